@@ -1,0 +1,167 @@
+"""`roboninja data …`: list, inspect, verify and trace dataset versions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.table import Table
+from rich.tree import Tree
+
+from ninja_cli.console import emit_json, fail, out, user_errors
+from ninja_cli.errors import CorruptDataError, NinjaError, StoreError
+from ninja_cli.options import DataDir, JsonOut, open_store
+from ninja_cli.store import parse_ref
+from ninja_cli.store.inspect import describe, lineage, list_versions, verify_version
+
+app = typer.Typer(help="Inspect the versioned dataset store.", no_args_is_help=True)
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} B"
+
+
+@app.command("ls")
+def ls(data_dir: DataDir = None, json_out: JsonOut = False) -> None:
+    """List every dataset version with its size, creation time and parents.
+
+    Example: roboninja data ls --data-dir data
+    """
+    with user_errors():
+        rows = list_versions(open_store(data_dir))
+    if json_out:
+        emit_json(rows)
+        return
+    table = Table("ref", "stage", "size", "created", "hash", "parents")
+    for r in rows:
+        if r.error:
+            table.add_row(r.ref, "[red]unreadable[/red]", "", "", "", r.error)
+        else:
+            table.add_row(
+                r.ref,
+                r.stage,
+                _size(r.size_bytes),
+                r.created,
+                r.content_hash[:12],
+                ", ".join(r.parents) or "—",
+            )
+    out.print(table if rows else "no datasets yet (run `roboninja gen-cores`)")
+
+
+@app.command("show")
+def show(
+    ref: Annotated[str, typer.Argument(help="kind@vN, kind@latest or kind@<hash-prefix>.")],
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Draw the dataset into this PNG file.")
+    ] = None,
+    data_dir: DataDir = None,
+    json_out: JsonOut = False,
+) -> None:
+    """Show a version's attributes and arrays; --plot draws kinds that can draw themselves.
+
+    Example: roboninja data show cores@latest --plot cores.png
+    """
+    with user_errors():
+        ds = open_store(data_dir).open(ref)
+        info = describe(ds)
+        if plot is not None:
+            from ninja_cli.report.plots import PLOTTERS  # matplotlib only when asked for
+
+            if ds.kind not in PLOTTERS:
+                raise NinjaError(
+                    f"{ds.ref}: '{ds.kind}' datasets cannot be plotted (plottable: {', '.join(PLOTTERS)})"
+                )
+            if plot.suffix.lower() != ".png":
+                raise NinjaError(f"--plot {plot}: give a .png file name")
+            try:
+                info["plot"] = str(PLOTTERS[ds.kind](ds, plot))
+            except NinjaError:
+                raise
+            except OSError as e:
+                raise NinjaError(f"--plot {plot}: cannot write it ({e.strerror})") from e
+            except Exception as e:  # undecodable chunks surface as assorted codec errors
+                raise CorruptDataError(
+                    f"{ds.ref}: cannot read its arrays ({type(e).__name__}); run `roboninja data verify {ds.ref}`"
+                ) from e
+    if json_out:
+        emit_json(info)
+        return
+    attrs = info["attrs"]
+    out.print(f"[bold]{info['ref']}[/bold]  {info['path']}  ({_size(info['size_bytes'])})")
+    for key in ("stage", "created", "package_version", "content_hash"):
+        out.print(f"  {key}: {attrs.get(key)}")
+    out.print(f"  schema: {attrs['schema']['name']}/{attrs['schema']['version']}")
+    parents = ", ".join(f"{p['kind']}@v{p['version']}" for p in attrs["parents"]) or "—"
+    out.print(f"  parents: {parents}")
+    out.print(f"  params: {attrs['params']}", soft_wrap=True)
+    table = Table("array", "shape", "dtype", "chunks")
+    for path, a in info["arrays"].items():
+        table.add_row(path, str(tuple(a["shape"])), a["dtype"], str(tuple(a["chunks"])))
+    out.print(table)
+    if "plot" in info:
+        out.print(f"plot written to {info['plot']}")
+
+
+@app.command("verify")
+def verify(
+    ref: Annotated[
+        str | None, typer.Argument(help="One version to check; default: every version.")
+    ] = None,
+    data_dir: DataDir = None,
+    json_out: JsonOut = False,
+) -> None:
+    """Recompute content hashes and report exactly which array differs. Exit 2 on any problem.
+
+    Example: roboninja data verify cores@v1
+    """
+    with user_errors():
+        store = open_store(data_dir)
+        if ref is None:
+            targets = [(k, v) for k in store.kinds() for v in store.versions(k)]
+            if not targets:
+                raise StoreError(f"{store.root}: no datasets to verify")
+        else:
+            targets = [store.resolve(parse_ref(ref))]
+        results = [verify_version(store, k, v) for k, v in targets]
+    bad = [r for r in results if not r.ok]
+    if json_out:
+        emit_json({"ok": not bad, "results": results})
+    else:
+        for r in results:
+            out.print(f"{'[green]ok[/green]  ' if r.ok else '[red]BAD[/red] '} {r.ref}")
+    if bad:
+        fail("; ".join(f"{r.ref}: {p}" for r in bad for p in r.problems))
+
+
+def _tree(node: dict[str, Any], tree: Tree) -> None:
+    for parent in node["parents"]:
+        label = f"{parent['ref']} [dim]{parent['hash'][:12]}[/dim]"
+        if parent.get("error"):
+            label += f" [red]({parent['error']})[/red]"
+        _tree(parent, tree.add(label))
+
+
+@app.command("lineage")
+def lineage_cmd(
+    ref: Annotated[str, typer.Argument(help="The version whose ancestry to show.")],
+    data_dir: DataDir = None,
+    json_out: JsonOut = False,
+) -> None:
+    """Show the tree of parent datasets a version was made from.
+
+    Example: roboninja data lineage demos@latest
+    """
+    with user_errors():
+        store = open_store(data_dir)
+        root = lineage(store, store.open(ref))
+    if json_out:
+        emit_json(root)
+        return
+    tree = Tree(f"[bold]{root['ref']}[/bold] [dim]{root['hash'][:12]}[/dim] ({root['stage']})")
+    _tree(root, tree)
+    out.print(tree)

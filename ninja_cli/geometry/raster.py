@@ -1,0 +1,35 @@
+"""Core masks and signed-distance images on the shared image grid (see `ImageConfig`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from ninja_cli.config import ImageConfig
+
+
+def pixel_centres(image: ImageConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Scene coordinates (X, Y) of every pixel centre, each (R, R); row 0 is the top."""
+    r = image.resolution
+    x = image.x_range[0] + (np.arange(r) + 0.5) * (image.x_range[1] - image.x_range[0]) / r
+    y = image.y_range[1] - (np.arange(r) + 0.5) * (image.y_range[1] - image.y_range[0]) / r
+    return np.meshgrid(x, y)
+
+
+def world_to_pixel(xy: np.ndarray, image: ImageConfig) -> np.ndarray:
+    """(N, 2) scene points → (N, 2) integer (row, col) of the pixel containing each point."""
+    xy = np.asarray(xy, dtype=np.float64)
+    r = image.resolution
+    col = np.floor((xy[:, 0] - image.x_range[0]) / (image.x_range[1] - image.x_range[0]) * r)
+    row = np.floor((image.y_range[1] - xy[:, 1]) / (image.y_range[1] - image.y_range[0]) * r)
+    return np.stack([row, col], axis=1).astype(np.int64)
+
+
+def rasterize(contour: np.ndarray, image: ImageConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Mask (uint8, 1 inside) and exact signed distance (float32, scene units, < 0 inside)."""
+    polygon = shapely.Polygon(contour)
+    x, y = pixel_centres(image)
+    inside = shapely.contains_xy(polygon, x.ravel(), y.ravel())
+    distance = shapely.distance(shapely.points(x.ravel(), y.ravel()), polygon.exterior)
+    sdf = np.where(inside, -distance, distance).reshape(x.shape)
+    return inside.reshape(x.shape).astype(np.uint8), sdf.astype(np.float32)

@@ -1,0 +1,123 @@
+"""The data contracts: which arrays and attributes each dataset kind must have.
+
+Declared in one place so a reader can see every contract at once; readers validate against
+them and say precisely what is missing, and writers are checked before commit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import zarr
+
+from ninja_cli.errors import SchemaError
+
+SCHEMA_PREFIX = "roboninja."
+COMMON_ATTRS = (
+    "schema",
+    "stage",
+    "params",
+    "parents",
+    "package_version",
+    "created",
+    "content_hash",
+    "manifest",
+)
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    dtype: str  # numpy dtype name, e.g. "float64"
+    ndim: int
+
+
+@dataclass(frozen=True)
+class Schema:
+    """One kind's contract at one version."""
+
+    kind: str
+    version: int
+    arrays: dict[str, ArraySpec]
+    attrs: tuple[str, ...] = ()
+    regenerate: str = ""  # the command that writes this kind, named in error messages
+    description: str = ""
+
+    @property
+    def name(self) -> str:
+        return SCHEMA_PREFIX + self.kind
+
+
+CORES = Schema(
+    kind="cores",
+    version=1,
+    arrays={
+        "contour/xy": ArraySpec("float64", 2),  # (P, 2) all contours concatenated, scene units
+        "contour/ends": ArraySpec("int64", 1),  # (n,) end offset of core i's points in contour/xy
+        "image/mask": ArraySpec("uint8", 3),  # (n, R, R) 1 inside the core
+        "image/sdf": ArraySpec("float32", 3),  # (n, R, R) signed distance, negative inside
+        "mesh/vertices": ArraySpec("float64", 2),  # (V, 3) extruded meshes concatenated
+        "mesh/vertex_ends": ArraySpec("int64", 1),
+        "mesh/faces": ArraySpec("int32", 2),  # (F, 3) indices local to each core's vertices
+        "mesh/face_ends": ArraySpec("int64", 1),
+        "meta/split": ArraySpec("int8", 1),  # index into attrs["splits"]
+        "meta/category": ArraySpec("int8", 1),  # index into attrs["categories"]
+        "meta/params": ArraySpec("float64", 2),  # (n, K) generating parameters, NaN-padded
+    },
+    attrs=("splits", "categories", "param_names", "image", "scene", "sources"),
+    regenerate="roboninja gen-cores",
+    description="core contours, masks, SDF images and extruded meshes",
+)
+
+SCHEMAS: dict[str, Schema] = {s.kind: s for s in (CORES,)}
+
+
+def schema_for(kind: str) -> Schema:
+    """The current schema of `kind`, or a SchemaError listing the known kinds."""
+    try:
+        return SCHEMAS[kind]
+    except KeyError:
+        raise SchemaError(
+            f"unknown dataset kind {kind!r}; known kinds: {', '.join(SCHEMAS)}"
+        ) from None
+
+
+def validate_group(group: zarr.Group, kind: str, where: str, *, committed: bool = True) -> Schema:
+    """Check `group` against the schema of `kind`; raise SchemaError naming the first problem."""
+    schema = schema_for(kind)
+    attrs = dict(group.attrs)
+    if committed:
+        tag = attrs.get("schema")
+        if not isinstance(tag, dict) or not str(tag.get("name", "")).startswith(SCHEMA_PREFIX):
+            raise SchemaError(
+                f"{where}: foreign zarr, not a roboninja dataset (no 'schema' attribute)"
+            )
+        if tag.get("name") != schema.name:
+            raise SchemaError(
+                f"{where}: holds a {tag.get('name')!r} dataset, expected {schema.name!r}"
+            )
+        found = tag.get("version")
+        if found != schema.version:
+            age = "older" if isinstance(found, int) and found < schema.version else "different"
+            raise SchemaError(
+                f"{where}: written with {age} schema {schema.kind}/{found}, this roboninja reads "
+                f"{schema.kind}/{schema.version}; regenerate it with `{schema.regenerate}`"
+            )
+        missing = [key for key in COMMON_ATTRS + schema.attrs if key not in attrs]
+    else:
+        missing = [key for key in schema.attrs if key not in attrs]
+    if missing:
+        raise SchemaError(f"{where}: missing attribute(s) {', '.join(missing)}")
+    for path, spec in schema.arrays.items():
+        try:
+            node = group[path]
+        except KeyError:
+            raise SchemaError(f"{where}: missing array '{path}'") from None
+        if not isinstance(node, zarr.Array):
+            raise SchemaError(f"{where}: '{path}' is a group, expected an array")
+        if np.dtype(node.dtype) != np.dtype(spec.dtype) or node.ndim != spec.ndim:
+            raise SchemaError(
+                f"{where}: array '{path}' is {node.dtype} with {node.ndim} dims, "
+                f"expected {spec.dtype} with {spec.ndim}"
+            )
+    return schema

@@ -1,0 +1,47 @@
+"""Shared fixtures: one tiny store per session, a CLI runner that separates stdout from stderr."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from ninja_cli.cli import app
+from ninja_cli.config import Preset, SceneConfig, cores_preset
+from ninja_cli.store import Store
+from stages import gen_cores
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> Store:
+    """A store holding one tiny `cores` version (read-only: tests must not write to it)."""
+    store = Store(tmp_path_factory.mktemp("tiny_store") / "data")
+    gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
+    return store
+
+
+@pytest.fixture()
+def fresh_store(tmp_path: Path) -> Store:
+    return Store(tmp_path / "data")
+
+
+class Cli:
+    """Invoke the app in-process; `json()` parses stdout."""
+
+    def __init__(self) -> None:
+        self.runner = CliRunner()
+
+    def __call__(self, *args: str, env: dict[str, str] | None = None):
+        return self.runner.invoke(app, [str(a) for a in args], env=env)
+
+    def json(self, *args: str) -> dict:
+        result = self(*args, "--json")
+        assert result.exit_code == 0, result.output
+        return json.loads(result.stdout)
+
+
+@pytest.fixture()
+def cli() -> Cli:
+    return Cli()
