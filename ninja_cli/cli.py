@@ -40,14 +40,10 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def root(
-    debug: Annotated[
-        bool, typer.Option("--debug", help="Show tracebacks for expected errors too.")
-    ] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for expected errors too.")] = False,
     version: Annotated[
         bool,
-        typer.Option(
-            "--version", callback=_version, is_eager=True, help="Print the version and exit."
-        ),
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit."),
     ] = False,
 ) -> None:
     """Stages read and write versioned datasets under --data-dir (default ./data)."""
@@ -99,9 +95,7 @@ def gen_cores(
         Path | None,
         typer.Option("--export-meshes", help="Also write one STL per core (mm) into this folder."),
     ] = None,
-    meters_per_unit: Annotated[
-        float, typer.Option(help="Real-world scale for exported meshes.")
-    ] = 0.5,
+    meters_per_unit: Annotated[float, typer.Option(help="Real-world scale for exported meshes.")] = 0.5,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -124,9 +118,7 @@ def gen_cores(
         config = _replace(config, image=_replace(config.image, resolution=resolution))
         scene = _replace(SceneConfig(), meters_per_unit=meters_per_unit)
         with progress_bars() as on_step:
-            summary = stage.run(
-                open_store(data_dir), config, scene, mesh_dir=export_meshes, on_step=on_step
-            )
+            summary = stage.run(open_store(data_dir), config, scene, mesh_dir=export_meshes, on_step=on_step)
     if json_out:
         emit_json(summary)
     else:
@@ -138,22 +130,16 @@ def import_cores(
     files: Annotated[
         list[Path], typer.Argument(help="Contours (.csv/.json of x,y) or meshes (.stl/.obj/.ply).")
     ],
-    units: Annotated[
-        Units, typer.Option(help="Units of the coordinates in the files.")
-    ] = Units.scene,
+    units: Annotated[Units, typer.Option(help="Units of the coordinates in the files.")] = Units.scene,
     place: Annotated[
         Placement,
         typer.Option(help="as-is: keep coordinates; board: bottom on the board, back at x=0.5525."),
     ] = Placement.as_is,
     section_z: Annotated[
         float | None,
-        typer.Option(
-            help="Height of the mesh cross-section, in the file's units. Default: mid-height."
-        ),
+        typer.Option(help="Height of the mesh cross-section, in the file's units. Default: mid-height."),
     ] = None,
-    preset: Annotated[
-        Preset, typer.Option(help="Image resolution of the preset to match.")
-    ] = Preset.quick,
+    preset: Annotated[Preset, typer.Option(help="Image resolution of the preset to match.")] = Preset.quick,
     resolution: Annotated[
         int | None, typer.Option(help="Mask/SDF image size (overrides the preset).")
     ] = None,

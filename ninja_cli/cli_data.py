@@ -56,9 +56,7 @@ def ls(data_dir: DataDir = None, json_out: JsonOut = False) -> None:
 @app.command("show")
 def show(
     ref: Annotated[str, typer.Argument(help="kind@vN, kind@latest or kind@<hash-prefix>.")],
-    plot: Annotated[
-        Path | None, typer.Option("--plot", help="Draw the dataset into this PNG file.")
-    ] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Draw the dataset into this PNG file.")] = None,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -109,9 +107,7 @@ def show(
 
 @app.command("verify")
 def verify(
-    ref: Annotated[
-        str | None, typer.Argument(help="One version to check; default: every version.")
-    ] = None,
+    ref: Annotated[str | None, typer.Argument(help="One version to check; default: every version.")] = None,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:

@@ -37,13 +37,9 @@ class SceneConfig:
     def __post_init__(self) -> None:
         (x0, y0), (x1, y1) = self.meat_lower, self.meat_upper
         if not (x0 < x1 and y0 < y1):
-            raise ValueError(
-                f"meat block must have lower < upper, got {self.meat_lower}, {self.meat_upper}"
-            )
+            raise ValueError(f"meat block must have lower < upper, got {self.meat_lower}, {self.meat_upper}")
         if not 0 < self.step_length <= 0.05:
-            raise ValueError(
-                f"step_length must be in (0, 0.05] scene units, got {self.step_length!r}"
-            )
+            raise ValueError(f"step_length must be in (0, 0.05] scene units, got {self.step_length!r}")
         if self.meters_per_unit <= 0:
             raise ValueError(f"meters_per_unit must be positive, got {self.meters_per_unit!r}")
 
@@ -87,9 +83,7 @@ class CoresConfig:
         if self.n_train + self.n_eval + self.n_ood == 0:
             raise ValueError("at least one core must be requested")
         if not 16 <= self.contour_samples <= 20_000:
-            raise ValueError(
-                f"contour_samples must be in [16, 20000], got {self.contour_samples!r}"
-            )
+            raise ValueError(f"contour_samples must be in [16, 20000], got {self.contour_samples!r}")
 
 
 def cores_preset(preset: Preset) -> CoresConfig:

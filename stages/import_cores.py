@@ -31,9 +31,7 @@ def run(
     cores, problems = [], []
     for path in files:
         try:
-            contour = load_core_file(
-                path, scene, units=units, placement=placement, section_z=section_z
-            )
+            contour = load_core_file(path, scene, units=units, placement=placement, section_z=section_z)
         except NinjaError as e:
             problems.append(str(e))
             continue

@@ -276,10 +276,7 @@ def test_lineage_follows_parents(tmp_path: Path) -> None:
         for path in parent.attrs["manifest"]:
             w.array(path, parent.group[path][...])
         w.attrs.update(
-            {
-                k: parent.attrs[k]
-                for k in ("splits", "categories", "param_names", "image", "scene", "sources")
-            }
+            {k: parent.attrs[k] for k in ("splits", "categories", "param_names", "image", "scene", "sources")}
         )
     child = w.dataset
     assert child is not None and child.ref == "cores@v2"

@@ -27,13 +27,9 @@ def core_rng(seed: int, split: str, category: str, index: int) -> np.random.Gene
     return np.random.default_rng([seed, SPLITS.index(split), CATEGORIES.index(category), index])
 
 
-def generate_core(
-    config: CoresConfig, scene: SceneConfig, split: str, category: str, index: int
-) -> Core:
+def generate_core(config: CoresConfig, scene: SceneConfig, split: str, category: str, index: int) -> Core:
     """The `index`-th core of (split, category); validated, so a bad generator fails loudly."""
-    shape = make_shape(
-        category, core_rng(config.seed, split, category, index), config.contour_samples
-    )
+    shape = make_shape(category, core_rng(config.seed, split, category, index), config.contour_samples)
     contour = validate_core(shape.contour, scene)
     return Core(contour, shape.category, split, shape.params)
 

@@ -54,9 +54,7 @@ def _read_csv(path: Path) -> np.ndarray:
                 header_seen = True
                 continue
             if len(values) != 2:
-                raise InputFileError(
-                    f"{path}: line {lineno} has {len(values)} value(s), expected x,y"
-                )
+                raise InputFileError(f"{path}: line {lineno} has {len(values)} value(s), expected x,y")
             rows.append(values)
     return np.array(rows, dtype=np.float64).reshape(-1, 2)
 

@@ -21,14 +21,10 @@ def extrude(contour: np.ndarray, z_range: tuple[float, float]) -> trimesh.Trimes
 def section(mesh: trimesh.Trimesh, z: float, where: str) -> np.ndarray:
     """The single closed loop where the plane at height `z` cuts `mesh`, as (N, 2) x, y points."""
     if not mesh.is_watertight:
-        raise InputFileError(
-            f"{where}: mesh is not watertight (holes or open edges); repair it first"
-        )
+        raise InputFileError(f"{where}: mesh is not watertight (holes or open edges); repair it first")
     zmin, zmax = mesh.bounds[:, 2]
     if not zmin < z < zmax:
-        raise InputFileError(
-            f"{where}: --section-z {z:g} is outside the mesh's z range [{zmin:g}, {zmax:g}]"
-        )
+        raise InputFileError(f"{where}: --section-z {z:g} is outside the mesh's z range [{zmin:g}, {zmax:g}]")
     path = mesh.section(plane_origin=[0.0, 0.0, z], plane_normal=[0.0, 0.0, 1.0])
     if path is None:
         raise InputFileError(f"{where}: the plane z={z:g} does not cut the mesh")

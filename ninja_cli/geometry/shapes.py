@@ -48,9 +48,7 @@ class Shape:
 
 def to_scene(xc: np.ndarray, yc: np.ndarray) -> np.ndarray:
     """Contour frame → scene coordinates, as (N, 2)."""
-    return np.stack(
-        [0.5 - _FRAME_SCALE * yc, 0.1 + _FRAME_SCALE * (xc - CONTOUR_LENGTH / 2)], axis=1
-    )
+    return np.stack([0.5 - _FRAME_SCALE * yc, 0.1 + _FRAME_SCALE * (xc - CONTOUR_LENGTH / 2)], axis=1)
 
 
 def _ccw(points: np.ndarray) -> np.ndarray:
@@ -90,9 +88,7 @@ def triangle_core(rng: np.random.Generator) -> Shape:
     y0, y1 = 0.01 - height / 3, 0.01 + 2 * height / 3
     xc = np.array([start, start + base / 2, start + base])
     yc = np.array([y0, y1, y0])
-    return Shape(
-        _ccw(to_scene(xc, yc)), "triangle", {"base": base, "height": height, "start": start}
-    )
+    return Shape(_ccw(to_scene(xc, yc)), "triangle", {"base": base, "height": height, "start": start})
 
 
 def rectangle_core(rng: np.random.Generator) -> Shape:
@@ -101,9 +97,7 @@ def rectangle_core(rng: np.random.Generator) -> Shape:
     y0, y1 = 0.01 - height / 2, 0.01 + height / 2
     xc = np.array([start, start + base, start + base, start])
     yc = np.array([y0, y0, y1, y1])
-    return Shape(
-        _ccw(to_scene(xc, yc)), "rectangle", {"base": base, "height": height, "start": start}
-    )
+    return Shape(_ccw(to_scene(xc, yc)), "rectangle", {"base": base, "height": height, "start": start})
 
 
 def ellipse_core(rng: np.random.Generator, samples: int) -> Shape:

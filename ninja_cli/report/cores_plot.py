@@ -30,9 +30,7 @@ def plot_cores(cores: CoreSet, path: Path, *, per_row: int = 8) -> Path:
         raise ValueError("the dataset holds no cores")
     scene = cores.scene
     (x0, y0), (x1, y1) = scene.meat_lower, scene.meat_upper
-    fig, axes = plt.subplots(
-        len(groups), per_row, figsize=(1.4 * per_row, 1.45 * len(groups)), squeeze=False
-    )
+    fig, axes = plt.subplots(len(groups), per_row, figsize=(1.4 * per_row, 1.45 * len(groups)), squeeze=False)
     for row, (split, category, indices) in enumerate(groups):
         for col in range(per_row):
             ax = axes[row][col]

@@ -18,9 +18,7 @@ from ninja_cli.errors import CorruptDataError
 
 def iter_arrays(group: zarr.Group) -> list[tuple[str, zarr.Array]]:
     """All arrays below `group`, as (path, array), sorted by path."""
-    found = [
-        (path, node) for path, node in group.members(max_depth=None) if isinstance(node, zarr.Array)
-    ]
+    found = [(path, node) for path, node in group.members(max_depth=None) if isinstance(node, zarr.Array)]
     return sorted(found, key=lambda item: item[0])
 
 

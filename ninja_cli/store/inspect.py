@@ -96,9 +96,7 @@ def verify_version(store: Store, kind: str, version: int) -> VerifyResult:
         array: zarr.Array = found[path]
         want = expected[path]
         if list(array.shape) != want["shape"]:
-            problems.append(
-                f"array '{path}' has shape {list(array.shape)}, committed {want['shape']}"
-            )
+            problems.append(f"array '{path}' has shape {list(array.shape)}, committed {want['shape']}")
             continue
         try:
             digest = array_digest(array, path)

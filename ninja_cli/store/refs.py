@@ -37,9 +37,7 @@ def parse_ref(text: str) -> Ref:
     """Parse a reference string, or raise RefError saying what the forms are."""
     kind, _, selector = text.strip().partition("@")
     if not KIND_RE.match(kind):
-        raise RefError(
-            f"bad dataset reference {text!r}: expected kind@vN, kind@latest or kind@<hash>"
-        )
+        raise RefError(f"bad dataset reference {text!r}: expected kind@vN, kind@latest or kind@<hash>")
     if selector in ("", "latest"):
         return Ref(kind)
     if m := _VERSION_RE.match(selector):

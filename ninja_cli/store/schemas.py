@@ -77,9 +77,7 @@ def schema_for(kind: str) -> Schema:
     try:
         return SCHEMAS[kind]
     except KeyError:
-        raise SchemaError(
-            f"unknown dataset kind {kind!r}; known kinds: {', '.join(SCHEMAS)}"
-        ) from None
+        raise SchemaError(f"unknown dataset kind {kind!r}; known kinds: {', '.join(SCHEMAS)}") from None
 
 
 def validate_group(group: zarr.Group, kind: str, where: str, *, committed: bool = True) -> Schema:
@@ -89,13 +87,9 @@ def validate_group(group: zarr.Group, kind: str, where: str, *, committed: bool 
     if committed:
         tag = attrs.get("schema")
         if not isinstance(tag, dict) or not str(tag.get("name", "")).startswith(SCHEMA_PREFIX):
-            raise SchemaError(
-                f"{where}: foreign zarr, not a roboninja dataset (no 'schema' attribute)"
-            )
+            raise SchemaError(f"{where}: foreign zarr, not a roboninja dataset (no 'schema' attribute)")
         if tag.get("name") != schema.name:
-            raise SchemaError(
-                f"{where}: holds a {tag.get('name')!r} dataset, expected {schema.name!r}"
-            )
+            raise SchemaError(f"{where}: holds a {tag.get('name')!r} dataset, expected {schema.name!r}")
         found = tag.get("version")
         if found != schema.version:
             age = "older" if isinstance(found, int) and found < schema.version else "different"

@@ -55,9 +55,7 @@ class Store:
 
     def require_exists(self) -> None:
         if not self.root.is_dir():
-            raise StoreError(
-                f"data directory {self.root} does not exist (set --data-dir or ROBONINJA_DATA)"
-            )
+            raise StoreError(f"data directory {self.root} does not exist (set --data-dir or ROBONINJA_DATA)")
 
     def kinds(self) -> list[str]:
         """Kinds with at least one committed version."""
@@ -86,9 +84,7 @@ class Store:
         versions = self.versions(ref.kind)
         if not versions:
             known = ", ".join(self.kinds()) or "none"
-            raise RefError(
-                f"{ref}: no '{ref.kind}' datasets in {self.root} (kinds present: {known})"
-            )
+            raise RefError(f"{ref}: no '{ref.kind}' datasets in {self.root} (kinds present: {known})")
         if ref.latest:
             return ref.kind, versions[-1]
         if ref.version is not None:
@@ -98,9 +94,7 @@ class Store:
                 )
             return ref.kind, ref.version
         matches = [
-            (v, h)
-            for v in versions
-            if (h := self._hash_of(ref.kind, v)).startswith(ref.hash_prefix or "")
+            (v, h) for v in versions if (h := self._hash_of(ref.kind, v)).startswith(ref.hash_prefix or "")
         ]
         if not matches:
             raise RefError(
@@ -134,14 +128,10 @@ def open_version_group(path: Path, kind: str, where: str) -> zarr.Group:
             raise SchemaError(
                 f"{where} ({path}): foreign zarr (format 3); roboninja datasets are zarr format 2"
             )
-        raise SchemaError(
-            f"{where} ({path}): not a committed roboninja dataset (no consolidated metadata)"
-        )
+        raise SchemaError(f"{where} ({path}): not a committed roboninja dataset (no consolidated metadata)")
     try:
         group = zarr.open_consolidated(str(path), mode="r", zarr_format=2)
     except Exception as e:  # zarr raises assorted types for unreadable metadata
-        raise SchemaError(
-            f"{where} ({path}): unreadable zarr metadata ({type(e).__name__}: {e})"
-        ) from e
+        raise SchemaError(f"{where} ({path}): unreadable zarr metadata ({type(e).__name__}: {e})") from e
     validate_group(group, kind, where)
     return group
