@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, TypeVar
 
 import typer
 from rich.table import Table
@@ -22,6 +22,11 @@ from ninja_cli.console import emit_json, out, progress_bars, state, user_errors
 from ninja_cli.errors import ConfigError
 from ninja_cli.geometry.io import Placement, Units
 from ninja_cli.options import DataDir, JsonOut, open_store
+
+if TYPE_CHECKING:
+    pass
+
+C = TypeVar("C")
 
 app = typer.Typer(
     help="RoboNinja: learn to cut the soft part of an object away from its hidden rigid core.",

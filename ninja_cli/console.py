@@ -44,15 +44,15 @@ def fail(message: str) -> None:
     raise typer.Exit(code=EXIT_USER_ERROR)
 
 
-def to_jsonable(obj: Any) -> Any:
+def _json_default(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return dataclasses.asdict(obj)
-    return obj
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
 
 
 def emit_json(obj: Any) -> None:
-    """Print machine-readable output, and nothing else, on stdout."""
-    typer.echo(json.dumps(to_jsonable(obj), indent=2, sort_keys=False))
+    """Print machine-readable output, and nothing else, on stdout (dataclasses become objects)."""
+    typer.echo(json.dumps(obj, indent=2, default=_json_default))
 
 
 @contextlib.contextmanager

@@ -74,8 +74,8 @@ def write_cores(
     tris, face_ends = _concat(faces, 3, "int32")
     w.array("contour/xy", xy)
     w.array("contour/ends", contour_ends, compress=False)
-    w.array("image/mask", masks, chunk_rows=max(1, (1 << 20) // (res * res)))
-    w.array("image/sdf", sdfs, chunk_rows=max(1, (1 << 20) // (4 * res * res)))
+    w.array("image/mask", masks, chunk_rows=max(1, (1 << 18) // (res * res)))  # a few images a chunk
+    w.array("image/sdf", sdfs, chunk_rows=max(1, (1 << 18) // (4 * res * res)))
     w.array("mesh/vertices", verts)
     w.array("mesh/vertex_ends", vertex_ends, compress=False)
     w.array("mesh/faces", tris)

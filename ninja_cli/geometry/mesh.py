@@ -29,13 +29,13 @@ def section(mesh: trimesh.Trimesh, z: float, where: str) -> np.ndarray:
     if path is None:
         raise InputFileError(f"{where}: the plane z={z:g} does not cut the mesh")
     planar, _ = path.to_2D(to_2D=np.eye(4))  # identity keeps the mesh's own x and y
-    polygons = planar.polygons_full
-    if len(polygons) != 1 or len(polygons[0].interiors):
+    loops = [p for p in planar.polygons_closed if p is not None]  # no rtree needed, unlike polygons_full
+    if len(loops) != 1:
         raise InputFileError(
-            f"{where}: the section at z={z:g} has {len(polygons)} separate region(s) "
-            f"{'with holes ' if polygons and polygons[0].interiors else ''}; a core needs exactly one loop"
+            f"{where}: the section at z={z:g} has {len(loops)} closed loops (separate regions or holes); "
+            "a core needs exactly one"
         )
-    return np.asarray(polygons[0].exterior.coords)[:-1]
+    return np.asarray(loops[0].exterior.coords)[:-1]
 
 
 def export_stl(mesh: trimesh.Trimesh, path: Path, millimetres_per_unit: float) -> None:

@@ -45,11 +45,11 @@ def validate_core(points: np.ndarray, scene: SceneConfig) -> np.ndarray:
     so that every cut starts in flesh.
     """
     pts = clean_contour(points)
-    ring = shapely.LinearRing(pts)
-    if not ring.is_simple:
+    collinear = np.linalg.matrix_rank(pts - pts.mean(axis=0), tol=1e-12) < 2
+    if not collinear and not shapely.LinearRing(pts).is_simple:
         raise CoreGeometryError("contour crosses itself (not a simple polygon)")
     polygon = shapely.Polygon(pts)
-    if polygon.area <= 1e-12:
+    if collinear or polygon.area <= 1e-12:
         raise CoreGeometryError("contour encloses no area")
     (bx0, by0), (bx1, by1) = scene.meat_lower, scene.meat_upper
     lo, hi = pts.min(axis=0), pts.max(axis=0)
