@@ -1,0 +1,449 @@
+"""The MLS-MPM solver: fields and kernels for a batch of cutting scenes, 2D or 3D.
+
+One substep reads top to bottom as the physics does (Hu et al. 2018, MLS-MPM):
+    trial F = (I + dt·C)·F  →  SVD  →  return mapping + stress, P2G  →  grid update
+    (gravity, board, clamp, core, knife; work done by the knife)  →  G2P.
+Everything has a frame axis over one checkpoint chunk (`x[f, p]`, `grid_m[f, b, i, j]`;
+kernels read frame f and write f + 1, never in place) so Taichi autodiff stays legal and the
+backward pass, after recomputing the chunk from its checkpoint, runs each phase's `.grad` in
+reverse without recomputing grids a second time. Without gradients there are two frames,
+used alternately. SVD has a hand-written backward (`svd_grad`): differentiating Taichi's
+iterative SVD is not reliable.
+
+Differentiated kernels are branch-free single assignment (`ti.select`, fresh names): a local
+reassigned under an `if` compiles into silently wrong gradients (machine-notes, trap 1).
+"""
+
+from typing import Any
+
+import numpy as np
+
+from ninja_cli.sim import runtime
+from ninja_cli.sim.config import SimConfig
+
+# Parameter slots in the `prm` field: data, not constants, so a firmer fruit or a new dt
+# needs no recompilation.
+P_DT, P_MU, P_LAM, P_YIELD, P_VOL, P_MASS, P_GRAVITY = range(7)
+P_FRICTION_BOARD, P_FRICTION_CORE, P_FRICTION_SUPPORT, P_FRICTION_KNIFE = range(7, 11)
+P_BOARD_Y, P_SUPPORT_X, P_MASS_EPS = range(11, 14)
+P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN = range(14, 18)
+N_PARAMS = 20
+
+
+def build(config: SimConfig, n_particles_capacity: int, requires_grad: bool) -> Any:
+    """Initialise Taichi for `config` and return an `Mpm` with fields allocated."""
+    ti = runtime.ensure(config.arch, config.precision)
+    return _make_class(ti)(config, n_particles_capacity, requires_grad)
+
+
+def _make_class(ti: Any) -> type:
+    """Define the solver class against an initialised `ti` (Taichi must not load at import)."""
+
+    @ti.func
+    def collide(v, normal, friction, v_collider, inside):
+        """Coulomb contact against a rigid collider moving at v_collider; no-op outside it."""
+        rel = v - v_collider
+        vn = rel.dot(normal)
+        push = ti.min(vn, 0.0)  # only the approaching part is removed
+        rel_t = rel - vn * normal
+        t_norm = ti.sqrt(rel_t.dot(rel_t) + 1e-20)
+        keep = ti.max(0.0, 1.0 + friction * push / t_norm)
+        rel_new = rel_t * keep + (vn - push) * normal
+        return ti.select(inside, v_collider + rel_new, v)
+
+    @ti.data_oriented
+    class Mpm:
+        def __init__(self, config: SimConfig, n_cap: int, requires_grad: bool) -> None:
+            dim, real = config.dim, ti.f64 if config.precision == "f64" else ti.f32
+            self.config, self.dim, self.real = config, dim, real
+            self.requires_grad = requires_grad
+            self.generation = runtime.generation()
+            self.n_cap, self.batch = n_cap, config.batch
+            self.frames = config.frames_per_chunk if requires_grad else 2
+            self.grid_shape = config.grid_shape
+            self.inv_dx = 1.0 / config.dx
+            self.lower = ti.Vector(list(config.grid_lower))
+            self.n_substeps_cap = config.max_actions * config.substeps_per_action + 1
+            g = requires_grad
+            fr, n = self.frames, n_cap
+            # particle state per frame, scene units
+            self.x = ti.Vector.field(dim, real, (fr, n), needs_grad=g)  # position
+            self.v = ti.Vector.field(dim, real, (fr, n), needs_grad=g)  # velocity
+            self.C = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # APIC affine velocity
+            self.F = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # deformation gradient
+            self.scene_of = ti.field(ti.i32, n)  # which batch scene a particle belongs to
+            # per-substep intermediates
+            self.F_tmp = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # trial deformation
+            self.U = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # SVD of F_tmp
+            self.sig = ti.Vector.field(dim, real, (fr, n), needs_grad=g)
+            self.V = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)
+            # grid, one per scene and frame
+            gs = (fr, self.batch, *self.grid_shape)
+            self.grid_mv = ti.Vector.field(dim, real, gs, needs_grad=g)  # momentum after P2G
+            self.grid_m = ti.field(real, gs, needs_grad=g)  # mass
+            self.grid_v = ti.Vector.field(dim, real, gs, needs_grad=g)  # velocity after the update
+            self.core_sdf = ti.field(real, gs[1:])  # static core collider sampled at nodes
+            self.core_normal = ti.Vector.field(dim, real, gs[1:])
+            # knife pose (x, y, θ) at every global substep, and work per action step
+            self.knife = ti.Vector.field(3, real, (self.batch, self.n_substeps_cap), needs_grad=g)
+            self.work = ti.field(real, (self.batch, config.max_actions), needs_grad=g)
+            self.prm = ti.field(real, N_PARAMS)
+            self._set_params()
+
+        def _set_params(self) -> None:
+            c = self.config
+            mat = c.effective_material
+            vol = (c.dx / c.particles_per_axis) ** c.dim  # physical volume, not the original's (dx/2)²
+            values = np.zeros(N_PARAMS)
+            values[[P_DT, P_MU, P_LAM, P_YIELD, P_VOL, P_MASS, P_GRAVITY]] = [
+                c.dt,
+                mat.mu,
+                mat.lam,
+                mat.yield_stress,
+                vol,
+                vol * mat.density,
+                c.gravity,
+            ]
+            values[[P_FRICTION_BOARD, P_FRICTION_CORE, P_FRICTION_SUPPORT, P_FRICTION_KNIFE]] = [
+                c.contact.board_friction,
+                c.contact.core_friction,
+                c.contact.support_friction,
+                c.contact.knife_friction,
+            ]
+            support_x = c.contact.support_x[0] if c.contact.support else 1e3
+            values[[P_BOARD_Y, P_SUPPORT_X, P_MASS_EPS]] = [
+                c.scene.meat_lower[1],
+                support_x,
+                1e-3 * vol * mat.density,
+            ]
+            k = c.knife
+            values[[P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN]] = [
+                k.half_width,
+                k.height,
+                np.cos(k.wedge_half_angle),
+                np.sin(k.wedge_half_angle),
+            ]
+            self.prm.from_numpy(values.astype(np.float64 if c.precision == "f64" else np.float32))
+
+        # ---- helpers -------------------------------------------------------------------
+        @ti.func
+        def stencil(self, xp):
+            """Base node and quadratic B-spline weights of a particle at xp."""
+            Xp = (xp - self.lower) * self.inv_dx
+            base = ti.max(ti.min(ti.cast(Xp - 0.5, ti.i32), ti.Vector(self.grid_shape) - 3), 0)
+            fx = Xp - ti.cast(base, self.real)
+            w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
+            return base, fx, w
+
+        @ti.func
+        def diag(self, values):
+            return ti.Matrix(
+                [
+                    [values[i] if i == j else 0.0 for j in ti.static(range(self.dim))]
+                    for i in ti.static(range(self.dim))
+                ]
+            )
+
+        @ti.func
+        def elastoplastic(self, F_tmp, U, sig, V):
+            """Von Mises return mapping in Hencky strain, then fixed-corotated Kirchhoff stress.
+
+            When nothing yields F passes through untouched, so the SVD only enters through R.
+            """
+            mu, lam, tau_y = self.prm[P_MU], self.prm[P_LAM], self.prm[P_YIELD]
+            sig_c = ti.max(sig, 0.05)  # guards log and the SVD gradient against collapsed cells
+            eps = ti.log(sig_c)
+            eps_hat = eps - eps.sum() / self.dim
+            eps_norm = ti.sqrt(eps_hat.dot(eps_hat) + 1e-8)
+            d_gamma = eps_norm - tau_y / (2.0 * mu)
+            eps_new = eps - ti.max(d_gamma, 0.0) / eps_norm * eps_hat
+            F_yield = U @ self.diag(ti.exp(eps_new)) @ V.transpose()
+            # A blend, not ti.select: selecting between matrix products compiles into a reverse
+            # kernel that loads before it stores (silently wrong gradients).
+            F_new = F_tmp + ti.cast(d_gamma > 0.0, self.real) * (F_yield - F_tmp)
+            R = U @ V.transpose()
+            J = F_new.determinant()
+            stress = 2.0 * mu * (F_new - R) @ F_new.transpose() + ti.Matrix.identity(
+                self.real, self.dim
+            ) * lam * J * (J - 1.0)
+            return F_new, stress
+
+        @ti.func
+        def lift(self, v2):
+            """A planar (x, y) vector in the simulation's dimension (z = 0 in 3D)."""
+            return ti.Vector([v2[0], v2[1]] + [0.0 for _ in ti.static(range(self.dim - 2))])
+
+        @ti.func
+        def knife_sdf(self, q):
+            """Signed distance and outward normal of the blade in its own frame (tip at 0)."""
+            ca, sa = self.prm[P_KNIFE_COS], self.prm[P_KNIFE_SIN]
+            hw = self.prm[P_KNIFE_HALF_WIDTH]
+            d0 = ca * q[0] - sa * q[1]  # right wedge face
+            d1 = -ca * q[0] - sa * q[1]  # left wedge face
+            d2 = q[0] - hw  # right side
+            d3 = -q[0] - hw  # left side
+            d4 = q[1] - self.prm[P_KNIFE_HEIGHT]  # spine
+            n0 = ti.Vector([ca, -sa])
+            n1 = ti.Vector([-ca, -sa])
+            s01 = ti.max(d0, d1)
+            m01 = ti.select(d1 > d0, n1, n0)
+            s012 = ti.max(s01, d2)
+            m012 = ti.select(d2 > s01, ti.Vector([1.0, 0.0]), m01)
+            s0123 = ti.max(s012, d3)
+            m0123 = ti.select(d3 > s012, ti.Vector([-1.0, 0.0]), m012)
+            s_all = ti.max(s0123, d4)
+            m_all = ti.select(d4 > s0123, ti.Vector([0.0, 1.0]), m0123)
+            return s_all, m_all
+
+        # ---- kernels: one substep ----------------------------------------------------------
+        @ti.kernel
+        def clear_grid(self, f: ti.i32):
+            for J in ti.grouped(self.core_sdf):
+                self.grid_m[f, J] = 0.0
+                self.grid_mv[f, J] = ti.Vector.zero(self.real, self.dim)
+
+        @ti.kernel
+        def trial_F(self, f: ti.i32, n: ti.i32):
+            for p in range(n):
+                self.F_tmp[f, p] = (
+                    ti.Matrix.identity(self.real, self.dim) + self.prm[P_DT] * self.C[f, p]
+                ) @ self.F[f, p]
+
+        @ti.kernel
+        def svd(self, f: ti.i32, n: ti.i32):
+            for p in range(n):
+                U, S, V = ti.svd(self.F_tmp[f, p], self.real)
+                self.U[f, p] = U
+                self.sig[f, p] = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
+                self.V[f, p] = V
+
+        @ti.kernel
+        def svd_grad(self, f: ti.i32, n: ti.i32):
+            """dL/dF_tmp from dL/dU, dL/dσ, dL/dV (Townsend's formula, split for stability).
+
+            The off-diagonal term F_ij(J_ij σ_j + σ_i K_ij)/(σ_j² − σ_i²) is written as
+            ½(J+K)_ij/(σ_j − σ_i) + ½(J−K)_ij/(σ_j + σ_i): for a loss that sees only R = UVᵀ,
+            J + K = 0 and the singular part vanishes instead of blowing up at F = I.
+            """
+            for p in range(n):
+                U, V, s = self.U[f, p], self.V[f, p], self.sig[f, p]
+                gU, gV, gs = self.U.grad[f, p], self.V.grad[f, p], self.sig.grad[f, p]
+                Jm = U.transpose() @ gU - gU.transpose() @ U
+                Km = V.transpose() @ gV - gV.transpose() @ V
+                inner = ti.Matrix.zero(self.real, self.dim, self.dim)
+                for i, j in ti.static(ti.ndrange(self.dim, self.dim)):
+                    if ti.static(i == j):
+                        inner[i, j] = gs[i]
+                    else:
+                        diff = s[j] - s[i]
+                        safe = ti.select(diff >= 0.0, ti.max(diff, 1e-6), ti.min(diff, -1e-6))
+                        inner[i, j] = 0.5 * (Jm[i, j] + Km[i, j]) / safe + 0.5 * (Jm[i, j] - Km[i, j]) / (
+                            s[j] + s[i]
+                        )
+                self.F_tmp.grad[f, p] += U @ inner @ V.transpose()
+
+        @ti.kernel
+        def p2g(self, f: ti.i32, n: ti.i32):
+            for p in range(n):
+                b = self.scene_of[p]
+                base, fx, w = self.stencil(self.x[f, p])
+                F_new, stress = self.elastoplastic(
+                    self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p]
+                )
+                self.F[(f + 1) % self.frames, p] = F_new
+                mass = self.prm[P_MASS]
+                affine = (
+                    -self.prm[P_DT] * self.prm[P_VOL] * 4.0 * self.inv_dx**2 * stress + mass * self.C[f, p]
+                )
+                momentum = mass * self.v[f, p]
+                for offset in ti.static(ti.grouped(ti.ndrange(*([3] * self.dim)))):
+                    dpos = (ti.cast(offset, self.real) - fx) / self.inv_dx
+                    wt = 1.0
+                    for d in ti.static(range(self.dim)):
+                        wt *= w[offset[d]][d]
+                    self.grid_mv[f, b, base + offset] += wt * (momentum + affine @ dpos)
+                    self.grid_m[f, b, base + offset] += wt * mass
+
+        @ti.kernel
+        def grid_update(self, f: ti.i32, g: ti.i32, s: ti.i32):
+            for J in ti.grouped(self.core_sdf):
+                dt = self.prm[P_DT]
+                b = J[0]
+                I = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
+                m = self.grid_m[f, J]
+                active = m > self.prm[P_MASS_EPS]
+                pos = self.lower + ti.cast(I, self.real) / self.inv_dx
+                v0 = self.grid_mv[f, J] / ti.max(m, self.prm[P_MASS_EPS]) + ti.Vector.unit(
+                    self.dim, 1, self.real
+                ) * (self.prm[P_GRAVITY] * dt)
+                zero = ti.Vector.zero(self.real, self.dim)
+                up = ti.Vector.unit(self.dim, 1, self.real)
+                left = -ti.Vector.unit(self.dim, 0, self.real)
+                board_sdf = pos[1] - self.prm[P_BOARD_Y]
+                v1 = collide(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0)
+                support_sdf = self.prm[P_SUPPORT_X] - pos[0]
+                v2 = collide(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0)
+                v3 = collide(v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0)
+                # knife: rigid motion from pose g to pose g + 1 over this substep
+                k0, k1 = self.knife[b, g], self.knife[b, g + 1]
+                c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
+                c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
+                rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
+                q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
+                moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
+                vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
+                sdf_k, n_local = self.knife_sdf(q)
+                n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
+                vk = self.lift(vk2)
+                nk = self.lift(n2)
+                v4 = collide(v3, nk, self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
+                self.work[b, s] += ti.select(active, m * (v4 - v3).dot(vk), 0.0)
+                v5 = ti.Vector(
+                    [
+                        ti.select(
+                            (I[d] < 2 and v4[d] < 0.0)
+                            or (I[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
+                            0.0,
+                            v4[d],
+                        )
+                        for d in ti.static(range(self.dim))
+                    ]
+                )
+                self.grid_v[f, J] = ti.select(active, v5, zero)
+
+        @ti.kernel
+        def g2p(self, f: ti.i32, n: ti.i32):
+            for p in range(n):
+                b = self.scene_of[p]
+                base, fx, w = self.stencil(self.x[f, p])
+                new_v = ti.Vector.zero(self.real, self.dim)
+                new_C = ti.Matrix.zero(self.real, self.dim, self.dim)
+                for offset in ti.static(ti.grouped(ti.ndrange(*([3] * self.dim)))):
+                    dpos = ti.cast(offset, self.real) - fx
+                    wt = 1.0
+                    for d in ti.static(range(self.dim)):
+                        wt *= w[offset[d]][d]
+                    gv = self.grid_v[f, b, base + offset]
+                    new_v += wt * gv
+                    new_C += 4.0 * self.inv_dx * wt * gv.outer_product(dpos)
+                nf = (f + 1) % self.frames
+                self.v[nf, p] = new_v
+                self.C[nf, p] = new_C
+                self.x[nf, p] = self.x[f, p] + self.prm[P_DT] * new_v
+
+        # ---- state transfer ----------------------------------------------------------------
+        @ti.kernel
+        def copy_frame(self, src: ti.i32, dst: ti.i32, n: ti.i32):
+            for p in range(n):
+                self.x[dst, p] = self.x[src, p]
+                self.v[dst, p] = self.v[src, p]
+                self.C[dst, p] = self.C[src, p]
+                self.F[dst, p] = self.F[src, p]
+
+        @ti.kernel
+        def read_state(
+            self,
+            f: ti.i32,
+            n: ti.i32,
+            x: ti.types.ndarray(),
+            v: ti.types.ndarray(),
+            C: ti.types.ndarray(),
+            F: ti.types.ndarray(),
+        ):
+            for p in range(n):
+                for i in ti.static(range(self.dim)):
+                    x[p, i] = self.x[f, p][i]
+                    v[p, i] = self.v[f, p][i]
+                    for j in ti.static(range(self.dim)):
+                        C[p, i, j] = self.C[f, p][i, j]
+                        F[p, i, j] = self.F[f, p][i, j]
+
+        @ti.kernel
+        def write_state(
+            self,
+            f: ti.i32,
+            n: ti.i32,
+            x: ti.types.ndarray(),
+            v: ti.types.ndarray(),
+            C: ti.types.ndarray(),
+            F: ti.types.ndarray(),
+        ):
+            for p in range(n):
+                for i in ti.static(range(self.dim)):
+                    self.x[f, p][i] = x[p, i]
+                    self.v[f, p][i] = v[p, i]
+                    for j in ti.static(range(self.dim)):
+                        self.C[f, p][i, j] = C[p, i, j]
+                        self.F[f, p][i, j] = F[p, i, j]
+
+        @ti.kernel
+        def read_state_grad(
+            self,
+            f: ti.i32,
+            n: ti.i32,
+            x: ti.types.ndarray(),
+            v: ti.types.ndarray(),
+            C: ti.types.ndarray(),
+            F: ti.types.ndarray(),
+        ):
+            for p in range(n):
+                for i in ti.static(range(self.dim)):
+                    x[p, i] = self.x.grad[f, p][i]
+                    v[p, i] = self.v.grad[f, p][i]
+                    for j in ti.static(range(self.dim)):
+                        C[p, i, j] = self.C.grad[f, p][i, j]
+                        F[p, i, j] = self.F.grad[f, p][i, j]
+
+        @ti.kernel
+        def write_state_grad(
+            self,
+            f: ti.i32,
+            n: ti.i32,
+            x: ti.types.ndarray(),
+            v: ti.types.ndarray(),
+            C: ti.types.ndarray(),
+            F: ti.types.ndarray(),
+        ):
+            for p in range(n):
+                for i in ti.static(range(self.dim)):
+                    self.x.grad[f, p][i] = x[p, i]
+                    self.v.grad[f, p][i] = v[p, i]
+                    for j in ti.static(range(self.dim)):
+                        self.C.grad[f, p][i, j] = C[p, i, j]
+                        self.F.grad[f, p][i, j] = F[p, i, j]
+
+        def clear_grads(self) -> None:
+            """Zero every gradient field (once per chunk: frames make per-substep clears unneeded)."""
+            for field in (
+                self.x,
+                self.v,
+                self.C,
+                self.F,
+                self.F_tmp,
+                self.U,
+                self.sig,
+                self.V,
+                self.grid_mv,
+                self.grid_m,
+                self.grid_v,
+            ):
+                field.grad.fill(0)
+
+        def substep(self, f: int, g: int, s: int, n: int) -> None:
+            """Advance frame f by one substep (global substep g, inside action step s)."""
+            self.clear_grid(f)
+            self.trial_F(f, n)
+            self.svd(f, n)
+            self.p2g(f, n)
+            self.grid_update(f, g, s)
+            self.g2p(f, n)
+
+        def substep_grad(self, f: int, g: int, s: int, n: int) -> None:
+            """Back-propagate through substep f, whose forward values are stored in frame f."""
+            self.g2p.grad(f, n)
+            self.grid_update.grad(f, g, s)
+            self.p2g.grad(f, n)
+            self.svd_grad(f, n)
+            self.trial_F.grad(f, n)
+
+    return Mpm

@@ -1,0 +1,64 @@
+"""Taichi runtime setup, done when a simulator is built and never at import.
+
+Taichi prints a banner and "Starting on arch" to stdout, which would corrupt `--json`
+output; both are silenced or sent to stderr. Kernels compile into a persistent offline cache
+in a known folder, so a second run of the same preset starts in seconds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from ninja_cli.errors import NinjaError
+
+_current: tuple[str, str] | None = None
+
+
+def cache_dir() -> Path:
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return base / "roboninja" / "taichi"
+
+
+def import_taichi() -> Any:
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # otherwise ti.init tries the network
+    import taichi as ti
+
+    return ti
+
+
+def ensure(arch: str, precision: str) -> Any:
+    """(Re)initialise Taichi for (arch, precision); returns the `taichi` module.
+
+    Re-initialising frees every field, so a simulator built earlier becomes unusable; a
+    simulator checks `generation()` before each call and says so instead of crashing.
+    """
+    global _current, _generation
+    ti = import_taichi()
+    target = (arch, precision)
+    if arch == "cuda":
+        with contextlib.redirect_stdout(sys.stderr):
+            if not ti.lang.misc.is_arch_supported(ti.cuda):
+                raise NinjaError("CUDA was requested but no CUDA device is available here; use --arch cpu")
+    with contextlib.redirect_stdout(sys.stderr):
+        ti.init(
+            arch=ti.cuda if arch == "cuda" else ti.cpu,
+            default_fp=ti.f64 if precision == "f64" else ti.f32,
+            offline_cache=True,
+            offline_cache_file_path=str(cache_dir()),
+            log_level=ti.WARN,
+        )
+    _current = target
+    _generation += 1
+    return ti
+
+
+_generation = 0
+
+
+def generation() -> int:
+    return _generation

@@ -1,0 +1,209 @@
+"""The cutting simulator a user drives: load cores, roll out knife paths, get energy gradients.
+
+A `CuttingSim` holds a batch of independent scenes advanced by the same kernel launches;
+launch overhead dominates small scenes on a CPU, so a batch of 8 costs far less than 8 runs.
+Gradients use checkpoint/recompute: the state at each chunk boundary is kept on the host,
+and a chunk is re-simulated (with every intermediate stored) just before it is
+back-propagated, so memory is bounded by one chunk whatever the horizon.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ninja_cli import kinematics
+from ninja_cli.errors import NinjaError
+from ninja_cli.sim import mpm, runtime
+from ninja_cli.sim.config import SimConfig
+from ninja_cli.sim.scene import core_field, lattice, sample_particles
+
+# Energy unit: reported energy = ENERGY_UNIT · work / (stiffness_scale · depth), with work in
+# scene units and depth = 1 (2D, plane strain per unit depth) or the block's z extent (3D).
+# The value makes a straight cut through a core-free block average ≈ 0.55 per action step,
+# the figure the original's logs imply (33.3 over 60 steps), so the paper's per-step failure
+# threshold of 3.0 keeps its meaning. See docs/benchmarks.md for the calibration run.
+ENERGY_UNIT = 1.0
+
+
+@dataclass
+class Rollout:
+    """What one batch rollout produced, per scene."""
+
+    energy: np.ndarray  # (B, T) energy per action step, in energy units
+    positions: np.ndarray  # (B,) of (n_b, dim) final particle positions
+    initial_positions: np.ndarray  # (B,) of (n_b, dim)
+    snapshots: dict[int, list[np.ndarray]]  # action step → per scene particle positions
+
+
+class CuttingSim:
+    """A batch of cutting scenes on one bounded grid; see the module docstring."""
+
+    def __init__(self, config: SimConfig, *, requires_grad: bool = False) -> None:
+        self.config = config
+        self.per_scene_capacity = len(lattice(config))
+        self.mpm = mpm.build(config, self.per_scene_capacity * config.batch, requires_grad)
+        self.requires_grad = requires_grad
+        self.n = 0
+        self.offsets = np.zeros(1, dtype=np.int64)
+        self.n_scenes = 0
+
+    @property
+    def depth(self) -> float:
+        z0, z1 = self.config.scene.meat_z
+        return 1.0 if self.config.dim == 2 else z1 - z0
+
+    @property
+    def energy_scale(self) -> float:
+        """Energy units per unit of simulated work."""
+        return ENERGY_UNIT / (self.config.stiffness_scale * self.depth)
+
+    def _check_alive(self) -> None:
+        if self.mpm.generation != runtime.generation():
+            raise NinjaError("this simulator was invalidated by building another one with different settings")
+
+    def load(self, contours: list[np.ndarray | None], seeds: list[int] | None = None) -> None:
+        """Set up one scene per contour (None: a block without a core)."""
+        self._check_alive()
+        if not 1 <= len(contours) <= self.config.batch:
+            raise NinjaError(f"a batch holds 1..{self.config.batch} scenes, got {len(contours)}")
+        seeds = seeds if seeds is not None else [self.config.seed] * len(contours)
+        parts = [sample_particles(self.config, c, seed) for c, seed in zip(contours, seeds, strict=True)]
+        self.offsets = np.concatenate([[0], np.cumsum([len(p) for p in parts])])
+        self.n, self.n_scenes = int(self.offsets[-1]), len(parts)
+        self.initial = [p.copy() for p in parts]
+        dim, n = self.config.dim, self.n
+        dtype = np.float64 if self.config.precision == "f64" else np.float32
+        x = np.concatenate(parts).astype(dtype)
+        eye = np.broadcast_to(np.eye(dim, dtype=dtype), (n, dim, dim)).copy()
+        self._initial_state = (x, np.zeros((n, dim), dtype), np.zeros((n, dim, dim), dtype), eye)
+        scene_of = np.zeros(self.mpm.n_cap, dtype=np.int32)
+        scene_of[:n] = np.repeat(np.arange(len(parts)), np.diff(self.offsets))
+        self.mpm.scene_of.from_numpy(scene_of)
+        sdf = np.ones((self.config.batch, *self.config.grid_shape), dtype)
+        normal = np.zeros((*sdf.shape, dim), dtype)
+        for b, contour in enumerate(contours):
+            sdf[b], normal[b] = core_field(self.config, contour)
+        self.mpm.core_sdf.from_numpy(sdf)
+        self.mpm.core_normal.from_numpy(normal)
+
+    def _set_knife(self, substep_poses: np.ndarray) -> None:
+        """substep_poses: (B_active, S, 3); padded with the last pose to the field's capacity."""
+        cap = self.mpm.n_substeps_cap
+        full = np.zeros((self.config.batch, cap, 3))
+        full[:, :, 1] = 10.0  # unused scenes: the knife far above everything
+        b, s = substep_poses.shape[:2]
+        full[:b, :s] = substep_poses
+        full[:b, s:] = substep_poses[:, -1:]
+        self.mpm.knife.from_numpy(full.astype(np.float64 if self.config.precision == "f64" else np.float32))
+
+    def _substep_poses(self, poses: np.ndarray) -> np.ndarray:
+        if poses.ndim != 3 or poses.shape[0] != self.n_scenes or poses.shape[2] != 3:
+            raise NinjaError(f"poses must be ({self.n_scenes}, T + 1, 3), got {poses.shape}")
+        if poses.shape[1] - 1 > self.config.max_actions:
+            raise NinjaError(
+                f"{poses.shape[1] - 1} actions exceed the simulator's capacity {self.config.max_actions}"
+            )
+        n_sub = self.config.substeps_per_action
+        return np.stack([kinematics.substep_poses(p, n_sub) for p in poses])
+
+    def _write_frame0(self, state: tuple[np.ndarray, ...]) -> None:
+        self.mpm.write_state(0, self.n, *state)
+
+    def _read_frame(self, f: int) -> tuple[np.ndarray, ...]:
+        dim, dtype = self.config.dim, np.float64 if self.config.precision == "f64" else np.float32
+        out = (
+            np.zeros((self.n, dim), dtype),
+            np.zeros((self.n, dim), dtype),
+            np.zeros((self.n, dim, dim), dtype),
+            np.zeros((self.n, dim, dim), dtype),
+        )
+        self.mpm.read_state(f, self.n, *out)
+        return out
+
+    def rollout(self, poses: np.ndarray, snapshot_steps: tuple[int, ...] = ()) -> Rollout:
+        """Run the knife through action-step poses (B, T + 1, 3); no gradients."""
+        self._check_alive()
+        n_steps = poses.shape[1] - 1
+        self._set_knife(self._substep_poses(poses))
+        self.mpm.work.fill(0)
+        self._write_frame0(self._initial_state)
+        n_sub, f = self.config.substeps_per_action, 0
+        frames = self.mpm.frames
+        snapshots: dict[int, list[np.ndarray]] = {}
+        if 0 in snapshot_steps:
+            snapshots[0] = self._split(self._read_frame(0)[0])
+        for s in range(n_steps):
+            for j in range(n_sub):
+                self.mpm.substep(f, s * n_sub + j, s, self.n)
+                f = (f + 1) % frames
+                if f == frames - 1 and j < n_sub - 1 and frames > 2:
+                    self.mpm.copy_frame(f, 0, self.n)
+                    f = 0
+            if frames > 2:
+                self.mpm.copy_frame(f, 0, self.n)
+                f = 0
+            if s + 1 in snapshot_steps:
+                snapshots[s + 1] = self._split(self._read_frame(f)[0])
+        final = self._split(self._read_frame(f)[0])
+        energy = self.mpm.work.to_numpy()[: self.n_scenes, :n_steps] * self.energy_scale
+        return Rollout(energy, final, self.initial, snapshots)
+
+    def _split(self, array: np.ndarray) -> list[np.ndarray]:
+        return [array[self.offsets[b] : self.offsets[b + 1]] for b in range(self.n_scenes)]
+
+    def energy_and_grad(self, poses: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Energy per step (B, T) and d(Σ weights·energy)/d(substep poses) (B, T·n + 1, 3)."""
+        self._check_alive()
+        if not self.requires_grad:
+            raise NinjaError("build the simulator with requires_grad=True to get gradients")
+        m, c = self.mpm, self.config
+        n_steps, n_sub = poses.shape[1] - 1, c.substeps_per_action
+        sub = self._substep_poses(poses)
+        self._set_knife(sub)
+        m.work.fill(0)
+        m.knife.grad.fill(0)
+        chunks = [(a, min(a + c.chunk_actions, n_steps)) for a in range(0, n_steps, c.chunk_actions)]
+        checkpoints = []
+        state = self._initial_state
+        for a0, a1 in chunks:  # forward: keep only the chunk boundaries
+            checkpoints.append(state)
+            self._write_frame0(state)
+            self._run_chunk(a0, a1)
+            state = self._read_frame((a1 - a0) * n_sub)
+        energy = m.work.to_numpy()[: self.n_scenes, :n_steps].copy()
+        work_grad = np.zeros((c.batch, c.max_actions))
+        work_grad[: self.n_scenes, :n_steps] = weights * self.energy_scale
+        carry = None
+        for (a0, a1), start in zip(reversed(chunks), reversed(checkpoints), strict=True):
+            self._write_frame0(start)
+            self._run_chunk(a0, a1)  # recompute, storing every frame of the chunk
+            m.clear_grads()
+            m.work.grad.from_numpy(work_grad.astype(m.work.grad.to_numpy().dtype))
+            last = (a1 - a0) * n_sub
+            if carry is not None:
+                m.write_state_grad(last, self.n, *carry)
+            for s in reversed(range(a0, a1)):
+                for j in reversed(range(n_sub)):
+                    m.substep_grad((s - a0) * n_sub + j, s * n_sub + j, s, self.n)
+            carry = self._read_frame_grad(0)
+        grad = m.knife.grad.to_numpy()[: self.n_scenes, : sub.shape[1]].astype(np.float64)
+        return energy * self.energy_scale, grad
+
+    def _run_chunk(self, a0: int, a1: int) -> None:
+        n_sub = self.config.substeps_per_action
+        for s in range(a0, a1):
+            for j in range(n_sub):
+                self.mpm.substep((s - a0) * n_sub + j, s * n_sub + j, s, self.n)
+
+    def _read_frame_grad(self, f: int) -> tuple[np.ndarray, ...]:
+        dim, dtype = self.config.dim, np.float64 if self.config.precision == "f64" else np.float32
+        out = (
+            np.zeros((self.n, dim), dtype),
+            np.zeros((self.n, dim), dtype),
+            np.zeros((self.n, dim, dim), dtype),
+            np.zeros((self.n, dim, dim), dtype),
+        )
+        self.mpm.read_state_grad(f, self.n, *out)
+        return out
