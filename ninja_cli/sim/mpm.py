@@ -269,10 +269,10 @@ def _make_class(ti: Any) -> type:
             for J in ti.grouped(self.core_sdf):
                 dt = self.prm[P_DT]
                 b = J[0]
-                I = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
+                node = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
                 m = self.grid_m[f, J]
                 active = m > self.prm[P_MASS_EPS]
-                pos = self.lower + ti.cast(I, self.real) / self.inv_dx
+                pos = self.lower + ti.cast(node, self.real) / self.inv_dx
                 v0 = self.grid_mv[f, J] / ti.max(m, self.prm[P_MASS_EPS]) + ti.Vector.unit(
                     self.dim, 1, self.real
                 ) * (self.prm[P_GRAVITY] * dt)
@@ -301,8 +301,8 @@ def _make_class(ti: Any) -> type:
                 v5 = ti.Vector(
                     [
                         ti.select(
-                            (I[d] < 2 and v4[d] < 0.0)
-                            or (I[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
+                            (node[d] < 2 and v4[d] < 0.0)
+                            or (node[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
                             0.0,
                             v4[d],
                         )
