@@ -17,6 +17,7 @@ from rich.table import Table
 
 from ninja_cli import __version__
 from ninja_cli.cli_data import app as data_app
+from ninja_cli.cli_sim import app as sim_app
 from ninja_cli.config import Preset, SceneConfig, cores_preset
 from ninja_cli.console import emit_json, out, progress_bars, state, user_errors
 from ninja_cli.errors import ConfigError
@@ -35,6 +36,7 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(data_app, name="data")
+app.add_typer(sim_app, name="sim")
 
 
 def _version(value: bool) -> None:

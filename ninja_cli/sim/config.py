@@ -139,12 +139,15 @@ class SimConfig:
 
 
 def sim_preset(preset: Preset, dim: int = 2) -> SimConfig:
-    """tiny: seconds, for tests; quick: a laptop demo; paper: the original's resolution."""
+    """tiny: seconds, for tests; quick: a laptop demo; paper: converged to a few percent.
+
+    docs/benchmarks.md has the convergence table these were chosen from.
+    """
     if dim == 3:
         dx = {Preset.tiny: 0.01, Preset.quick: 0.00625, Preset.paper: 1.0 / 128}[preset]
-        return SimConfig(dim=3, dx=dx, stiffness_scale=1.0 / 16 if preset is not Preset.paper else 1.0)
+        return SimConfig(dim=3, dx=dx, stiffness_scale=1.0 / 16 if preset is Preset.tiny else 1.0 / 8)
     if preset is Preset.tiny:
-        return SimConfig(dx=0.01, stiffness_scale=1.0 / 16, margin=0.03)
+        return SimConfig(dx=0.01, stiffness_scale=1.0 / 16)
     if preset is Preset.quick:
-        return SimConfig(dx=0.005, stiffness_scale=1.0 / 16)
+        return SimConfig(dx=0.005, stiffness_scale=1.0 / 8)
     return SimConfig(dx=0.0025, stiffness_scale=1.0 / 4)

@@ -137,10 +137,7 @@ class CuttingSim:
         for s in range(n_steps):
             for j in range(n_sub):
                 self.mpm.substep(f, s * n_sub + j, s, self.n)
-                f = (f + 1) % frames
-                if f == frames - 1 and j < n_sub - 1 and frames > 2:
-                    self.mpm.copy_frame(f, 0, self.n)
-                    f = 0
+                f = (f + 1) % frames  # two frames used alternately, or a chunk's worth
             if frames > 2:
                 self.mpm.copy_frame(f, 0, self.n)
                 f = 0
@@ -207,3 +204,22 @@ class CuttingSim:
         )
         self.mpm.read_state_grad(f, self.n, *out)
         return out
+
+    def energy_and_action_grad(
+        self, starts: np.ndarray, actions: np.ndarray, weights: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Energy (B, T) and the gradient of Σ weights·energy w.r.t. actions (B, T, 2) and starts (B, 3).
+
+        The physics gives d/d(substep poses); the kinematics (torch) carries it back to the
+        actions and the start pose, so the constant step length holds by construction.
+        """
+        import torch
+
+        a = torch.tensor(actions, dtype=torch.float64, requires_grad=True)
+        st = torch.tensor(starts, dtype=torch.float64, requires_grad=True)
+        n_sub = self.config.substeps_per_action
+        poses = torch.stack([kinematics.poses_from_actions(st[b], a[b]) for b in range(len(a))])
+        sub = torch.stack([kinematics.substep_poses(p, n_sub) for p in poses])
+        energy, grad = self.energy_and_grad(poses.detach().numpy(), weights)
+        sub.backward(torch.as_tensor(grad))
+        return energy, a.grad.numpy(), st.grad.numpy()

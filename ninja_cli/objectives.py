@@ -1,0 +1,136 @@
+"""Closed-form terms of the trajectory loss and the cut metrics (paper §III-A, original §3).
+
+Only the energy term needs the physics; cut mass, collision and the pre-contact regularizers
+are exact functions of the knife path and the core contour, computed here in torch with
+exact gradients. Metrics (cut-mass ratio, the region that could be cut) use shapely.
+
+Paths are poses (T + 1, 3) from `kinematics.poses_from_actions`, scene units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+import torch
+
+from ninja_cli import kinematics
+from ninja_cli.config import SceneConfig
+
+
+def _clip_y(y: torch.Tensor, scene: SceneConfig) -> torch.Tensor:
+    return torch.clamp(y, scene.meat_lower[1], scene.meat_upper[1])
+
+
+def cut_loss(poses: torch.Tensor, scene: SceneConfig, boundary_x: float = 0.5) -> torch.Tensor:
+    """L_m: the block area between the path and x = boundary_x, plus what is left below it.
+
+    The area between the path and the boundary, integrated over the clipped height, shrinks
+    as the path moves towards the core. The terminal term charges the height still to cut as
+    if the knife dropped straight down from its last x; unlike the original it is measured
+    from the board (the original used clip(y_T), so even a finished cut paid 0.025·Δx).
+    """
+    x, y = poses[:, 0], _clip_y(poses[:, 1], scene)
+    gap = torch.relu(boundary_x - x)
+    trapezoids = 0.5 * (gap[:-1] + gap[1:]) * (y[:-1] - y[1:])
+    return trapezoids.sum() + gap[-1] * (y[-1] - scene.meat_lower[1])
+
+
+def polygon_distance(points: torch.Tensor, contour: np.ndarray) -> torch.Tensor:
+    """Exact signed distance (negative inside) from points (M, 2) to a polygon; differentiable."""
+    a = torch.as_tensor(contour, dtype=points.dtype, device=points.device)
+    b = torch.roll(a, -1, 0)
+    ab = b - a  # (S, 2)
+    ap = points[:, None, :] - a[None]  # (M, S, 2)
+    t = torch.clamp((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-30), 0.0, 1.0)
+    diff = ap - t[..., None] * ab
+    dist = torch.sqrt((diff * diff).sum(-1).min(dim=1).values + 1e-30)
+    pts = points.detach().cpu().numpy()
+    inside = shapely.contains_xy(shapely.Polygon(contour), pts[:, 0], pts[:, 1])
+    sign = torch.as_tensor(np.where(inside, -1.0, 1.0), dtype=points.dtype, device=points.device)
+    return sign * dist
+
+
+def collision_loss(
+    poses: torch.Tensor, contour: np.ndarray, scene: SceneConfig, n_points: int = 5, power: int = 4
+) -> torch.Tensor:
+    """L_col = (1/T) Σ_i Σ_k [(margin − φ(q_ik))⁺]^k over blade points q_ik of poses 1..T."""
+    points = kinematics.blade_points(poses[1:], n_points, scene.blade_height).reshape(-1, 2)
+    phi = polygon_distance(points, contour)
+    return torch.relu(scene.collision_margin - phi).pow(power).sum() / (poses.shape[0] - 1)
+
+
+def pre_contact_losses(poses: torch.Tensor, actions: torch.Tensor, scene: SceneConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L_rot, L_move): above the block, keep the blade still and aligned with its travel.
+
+    The original's two small regularizers shape only the motion before contact; the paper
+    does not list them. Weights are the caller's.
+    """
+    above = (poses[:-1, 1] > scene.meat_upper[1]).to(poses.dtype)
+    blade = torch.cat([poses[:1, 2], actions[:, 0]])
+    rotation = (above * (blade[1:] - blade[:-1]).pow(2)).mean()
+    travel = torch.cat([poses.new_zeros(1), actions[:, 1]])
+    above_all = (poses[:, 1] > scene.meat_upper[1]).to(poses.dtype)
+    move = (above_all * (blade - travel).pow(2)).mean()
+    return rotation, move
+
+
+@dataclass(frozen=True)
+class CutRegion:
+    """The soft material a cut could remove: what lies in front of the core (original §9.3)."""
+
+    polygon: shapely.Geometry
+    area: float
+
+
+def cuttable_region(contour: np.ndarray | None, scene: SceneConfig, reference_x: float | None = None) -> CutRegion:
+    """Flesh left of x_ref (the knife start), plus pockets right of it cut off by the core.
+
+    The original summed every piece of [x_ref, 0.6] × block minus core except `geoms[0]`,
+    assuming that was the main piece; here the main piece is the one touching the block's
+    back face, which is what "attached behind the core" means.
+    """
+    (x0, y0), (x1, y1) = scene.meat_lower, scene.meat_upper
+    x_ref = scene.knife_start[0] if reference_x is None else reference_x
+    core = shapely.Polygon(contour) if contour is not None else shapely.Polygon()
+    front = shapely.box(x0, y0, x_ref, y1).difference(core)
+    back = shapely.box(x_ref, y0, x1, y1).difference(core)
+    pieces = list(getattr(back, "geoms", [back]))
+    back_face = shapely.LineString([(x1, y0), (x1, y1)])
+    pockets = [p for p in pieces if p.distance(back_face) > 1e-9]
+    region = shapely.union_all([front, *pockets])
+    return CutRegion(region, float(region.area))
+
+
+def left_of_path(poses: np.ndarray, scene: SceneConfig) -> shapely.Geometry:
+    """The part of the plane left of the knife path, extended straight up and straight down."""
+    far_left = scene.meat_lower[0] - 1.0
+    top, bottom = scene.meat_upper[1] + 1.0, scene.meat_lower[1] - 1.0
+    path = np.asarray(poses)[:, :2]
+    ring = np.vstack([[far_left, top], [path[0, 0], top], path, [path[-1, 0], bottom], [far_left, bottom]])
+    return shapely.make_valid(shapely.Polygon(ring))
+
+
+def geometric_cut_ratio(poses: np.ndarray, contour: np.ndarray | None, scene: SceneConfig) -> float:
+    """Area of the cuttable flesh left of the path over all cuttable flesh (the paper's metric)."""
+    region = cuttable_region(contour, scene)
+    if region.area <= 0:
+        return 0.0
+    return float(region.polygon.intersection(left_of_path(poses, scene)).area / region.area)
+
+
+def physical_cut_ratio(
+    initial: np.ndarray, final: np.ndarray, poses: np.ndarray, contour: np.ndarray | None, scene: SceneConfig
+) -> float:
+    """Fraction of the cuttable flesh (by mass) that ends up left of the knife path.
+
+    Unlike the geometric ratio, this is measured on the simulated particles: material that
+    the blade dragged along or that flowed back around it counts where it ended.
+    """
+    region = cuttable_region(contour, scene)
+    started = shapely.contains_xy(region.polygon, initial[:, 0], initial[:, 1])
+    if not started.any():
+        return 0.0
+    left = shapely.contains_xy(left_of_path(poses, scene), final[:, 0], final[:, 1])
+    return float(np.count_nonzero(started & left) / np.count_nonzero(started))
