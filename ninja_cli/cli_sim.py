@@ -22,7 +22,7 @@ PresetOpt = Annotated[Preset, typer.Option(help="Resolution: tiny (tests), quick
 Arch = Annotated[str, typer.Option(help="cpu, or cuda where a GPU is present.")]
 
 
-def _config(preset: Preset, dim: int, precision: str, arch: str):  # noqa: ANN202
+def _config(preset: Preset, dim: int, precision: str, arch: str):
     from ninja_cli.sim.config import sim_preset
 
     if dim not in (2, 3):
@@ -45,7 +45,7 @@ def _contour(core: str, index: int, data_dir: Path | None) -> np.ndarray | None:
     return cores.contour(index)
 
 
-def _trajectory(spec: str):  # noqa: ANN202
+def _trajectory(spec: str):
     from ninja_cli.config import SceneConfig
     from ninja_cli.sim import trajectories
 
@@ -62,7 +62,9 @@ def _trajectory(spec: str):  # noqa: ANN202
 
 @app.command("rollout")
 def rollout(
-    core: Annotated[str, typer.Option(help="Cores dataset reference, or 'none' for a block without a core.")] = "cores@latest",
+    core: Annotated[
+        str, typer.Option(help="Cores dataset reference, or 'none' for a block without a core.")
+    ] = "cores@latest",
     index: Annotated[int, typer.Option(help="Which core of the dataset.")] = 0,
     trajectory: Annotated[
         str, typer.Option(help="straight, init (the paper's collision-free start) or a JSON file.")
@@ -90,8 +92,16 @@ def rollout(
         config = _config(preset, dim, precision, arch)
         contour = _contour(core, index, data_dir)
         start, actions = _trajectory(trajectory)
-        err.print(f"simulating {len(actions)} actions × {config.substeps_per_action} substeps ({config.dim}D)…")
-        summary = sim_run.rollout(config, contour, start, actions, n_frames=5 if out_file is None or out_file.suffix == ".png" else 31)
+        err.print(
+            f"simulating {len(actions)} actions × {config.substeps_per_action} substeps ({config.dim}D)…"
+        )
+        summary = sim_run.rollout(
+            config,
+            contour,
+            start,
+            actions,
+            n_frames=5 if out_file is None or out_file.suffix == ".png" else 31,
+        )
         if out_file is not None:
             try:
                 if out_file.suffix.lower() == ".gif":
@@ -100,8 +110,12 @@ def rollout(
                     render.save_strip(out_file, config, summary.frames, contour, np.array(summary.energy))
             except OSError as e:
                 raise NinjaError(f"--out {out_file}: cannot write it ({e.strerror})") from None
-    result = summary.public() | {"core": core, "index": index, "trajectory": trajectory,
-                                 "picture": str(out_file) if out_file else None}
+    result = summary.public() | {
+        "core": core,
+        "index": index,
+        "trajectory": trajectory,
+        "picture": str(out_file) if out_file else None,
+    }
     if json_out:
         emit_json(result)
         return
@@ -143,6 +157,8 @@ def grad_check(
         return
     table = Table("component", "autodiff", "finite difference", "rel. error")
     for c in result.components:
-        table.add_row(c["component"], f"{c['autodiff']:.6g}", f"{c['finite_difference']:.6g}", f"{c['rel_err']:.2e}")
+        table.add_row(
+            c["component"], f"{c['autodiff']:.6g}", f"{c['finite_difference']:.6g}", f"{c['rel_err']:.2e}"
+        )
     out.print(table)
     out.print(f"max_rel_err {result.max_rel_err:.2e} ({result.compile_and_run_seconds:.1f} s)")

@@ -61,7 +61,9 @@ def collision_loss(
     return torch.relu(scene.collision_margin - phi).pow(power).sum() / (poses.shape[0] - 1)
 
 
-def pre_contact_losses(poses: torch.Tensor, actions: torch.Tensor, scene: SceneConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def pre_contact_losses(
+    poses: torch.Tensor, actions: torch.Tensor, scene: SceneConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(L_rot, L_move): above the block, keep the blade still and aligned with its travel.
 
     The original's two small regularizers shape only the motion before contact; the paper
@@ -84,7 +86,9 @@ class CutRegion:
     area: float
 
 
-def cuttable_region(contour: np.ndarray | None, scene: SceneConfig, reference_x: float | None = None) -> CutRegion:
+def cuttable_region(
+    contour: np.ndarray | None, scene: SceneConfig, reference_x: float | None = None
+) -> CutRegion:
     """Flesh left of x_ref (the knife start), plus pockets right of it cut off by the core.
 
     The original summed every piece of [x_ref, 0.6] × block minus core except `geoms[0]`,

@@ -51,6 +51,7 @@ class ContactConfig:
     core_friction: float = 0.5
     support_friction: float = 0.5
     knife_friction: float = 0.0  # the original's knife is frictionless
+    board: bool = True  # the chopping board under the block (off: the block falls freely)
     support: bool = True  # a wall at x ∈ [0.6, 0.62] holding the block's back face
     support_x: tuple[float, float] = (0.6, 0.62)
 
@@ -80,6 +81,7 @@ class SimConfig:
     max_actions: int = 80  # horizon capacity
     chunk_actions: int = 1  # actions between gradient checkpoints
     seed: int = 0
+    threads: int = 0  # CPU threads for Taichi; 0 = all. One thread makes runs bit-for-bit repeatable
     material: MaterialConfig = field(default_factory=MaterialConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
     knife: KnifeGeometry = field(default_factory=KnifeGeometry)

@@ -32,7 +32,7 @@ N_PARAMS = 20
 
 def build(config: SimConfig, n_particles_capacity: int, requires_grad: bool) -> Any:
     """Initialise Taichi for `config` and return an `Mpm` with fields allocated."""
-    ti = runtime.ensure(config.arch, config.precision)
+    ti = runtime.ensure(config.arch, config.precision, config.threads)
     return _make_class(ti)(config, n_particles_capacity, requires_grad)
 
 
@@ -112,7 +112,7 @@ def _make_class(ti: Any) -> type:
             ]
             support_x = c.contact.support_x[0] if c.contact.support else 1e3
             values[[P_BOARD_Y, P_SUPPORT_X, P_MASS_EPS]] = [
-                c.scene.meat_lower[1],
+                c.scene.meat_lower[1] if c.contact.board else -1e3,
                 support_x,
                 1e-3 * vol * mat.density,
             ]
@@ -411,6 +411,26 @@ def _make_class(ti: Any) -> type:
                     for j in ti.static(range(self.dim)):
                         self.C.grad[f, p][i, j] = C[p, i, j]
                         self.F.grad[f, p][i, j] = F[p, i, j]
+
+        @ti.kernel
+        def material_update(
+            self,
+            k: ti.i32,
+            F_in: ti.types.ndarray(),
+            F_out: ti.types.ndarray(),
+            stress_out: ti.types.ndarray(),
+        ):
+            """The constitutive update alone (SVD, return mapping, stress) on k given F_tmp."""
+            for p in range(k):
+                F_tmp = ti.Matrix(
+                    [[F_in[p, i, j] for j in ti.static(range(self.dim))] for i in ti.static(range(self.dim))]
+                )
+                U, S, V = ti.svd(F_tmp, self.real)
+                sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
+                F_new, stress = self.elastoplastic(F_tmp, U, sig, V)
+                for i, j in ti.static(ti.ndrange(self.dim, self.dim)):
+                    F_out[p, i, j] = F_new[i, j]
+                    stress_out[p, i, j] = stress[i, j]
 
         def clear_grads(self) -> None:
             """Zero every gradient field (once per chunk: frames make per-substep clears unneeded)."""

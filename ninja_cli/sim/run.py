@@ -77,7 +77,9 @@ class GradCheck:
     compile_and_run_seconds: float
 
 
-def grad_check(config: SimConfig, contour: np.ndarray | None, n_actions: int = 10, seed: int = 0) -> GradCheck:
+def grad_check(
+    config: SimConfig, contour: np.ndarray | None, n_actions: int = 10, seed: int = 0
+) -> GradCheck:
     """Autodiff vs central finite differences of the total energy on a few action components.
 
     Runs in f64 (finite differences in f32 are noise). Grid contact switches on and off as
@@ -122,7 +124,14 @@ def grad_check(config: SimConfig, contour: np.ndarray | None, n_actions: int = 1
             estimates = [fd(4.3e-8), fd(1.7e-8)]  # a contact switch was crossed: step elsewhere
         numeric = estimates[-1]
         scale = max(abs(numeric), abs(analytic), 1e-9)
-        components.append({"component": name, "autodiff": analytic, "finite_difference": numeric,
-                           "rel_err": abs(analytic - numeric) / scale})
-    return GradCheck(config.dim, "f64", max(c["rel_err"] for c in components), components,
-                     time.perf_counter() - t0)
+        components.append(
+            {
+                "component": name,
+                "autodiff": analytic,
+                "finite_difference": numeric,
+                "rel_err": abs(analytic - numeric) / scale,
+            }
+        )
+    return GradCheck(
+        config.dim, "f64", max(c["rel_err"] for c in components), components, time.perf_counter() - t0
+    )

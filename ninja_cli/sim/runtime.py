@@ -15,7 +15,8 @@ from typing import Any
 
 from ninja_cli.errors import NinjaError
 
-_current: tuple[str, str] | None = None
+_generation = 0
+_settings: tuple[str, str, int] | None = None
 
 
 def cache_dir() -> Path:
@@ -31,15 +32,17 @@ def import_taichi() -> Any:
     return ti
 
 
-def ensure(arch: str, precision: str) -> Any:
-    """(Re)initialise Taichi for (arch, precision); returns the `taichi` module.
+def ensure(arch: str, precision: str, threads: int = 0) -> Any:
+    """Make Taichi run with (arch, precision, threads); returns the `taichi` module.
 
-    Re-initialising frees every field, so a simulator built earlier becomes unusable; a
-    simulator checks `generation()` before each call and says so instead of crashing.
+    With the same settings the live runtime is reused, so several simulators coexist. Other
+    settings need `ti.init`, which frees every field: a simulator built earlier becomes
+    unusable, checks `generation()` before each call, and says so instead of crashing.
     """
-    global _current, _generation
+    global _generation, _settings
     ti = import_taichi()
-    target = (arch, precision)
+    if _settings == (arch, precision, threads):
+        return ti  # new fields can be added to a live runtime; earlier simulators stay valid
     if arch == "cuda":
         with contextlib.redirect_stdout(sys.stderr):
             if not ti.lang.misc.is_arch_supported(ti.cuda):
@@ -51,13 +54,11 @@ def ensure(arch: str, precision: str) -> Any:
             offline_cache=True,
             offline_cache_file_path=str(cache_dir()),
             log_level=ti.WARN,
+            **({"cpu_max_num_threads": threads} if threads > 0 else {}),
         )
-    _current = target
     _generation += 1
+    _settings = (arch, precision, threads)
     return ti
-
-
-_generation = 0
 
 
 def generation() -> int:

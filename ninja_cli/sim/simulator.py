@@ -9,6 +9,7 @@ back-propagated, so memory is bounded by one chunk whatever the horizon.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +25,7 @@ from ninja_cli.sim.scene import core_field, lattice, sample_particles
 # The value makes a straight cut through a core-free block average ≈ 0.55 per action step,
 # the figure the original's logs imply (33.3 over 60 steps), so the paper's per-step failure
 # threshold of 3.0 keeps its meaning. See docs/benchmarks.md for the calibration run.
-ENERGY_UNIT = 1.0
+ENERGY_UNIT = 9.85  # = 0.55 / 0.05586, the quick preset's straight cut (2026-12-12)
 
 
 @dataclass
@@ -63,8 +64,16 @@ class CuttingSim:
         if self.mpm.generation != runtime.generation():
             raise NinjaError("this simulator was invalidated by building another one with different settings")
 
-    def load(self, contours: list[np.ndarray | None], seeds: list[int] | None = None) -> None:
-        """Set up one scene per contour (None: a block without a core)."""
+    def load(
+        self,
+        contours: list[np.ndarray | None],
+        seeds: list[int] | None = None,
+        initial_velocity: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
+        """Set up one scene per contour (None: a block without a core).
+
+        `initial_velocity` maps particle positions (n, dim) to velocities, for physics checks.
+        """
         self._check_alive()
         if not 1 <= len(contours) <= self.config.batch:
             raise NinjaError(f"a batch holds 1..{self.config.batch} scenes, got {len(contours)}")
@@ -77,7 +86,8 @@ class CuttingSim:
         dtype = np.float64 if self.config.precision == "f64" else np.float32
         x = np.concatenate(parts).astype(dtype)
         eye = np.broadcast_to(np.eye(dim, dtype=dtype), (n, dim, dim)).copy()
-        self._initial_state = (x, np.zeros((n, dim), dtype), np.zeros((n, dim, dim), dtype), eye)
+        v = np.zeros((n, dim), dtype) if initial_velocity is None else np.asarray(initial_velocity(x), dtype)
+        self._initial_state = (x, v, np.zeros((n, dim, dim), dtype), eye)
         scene_of = np.zeros(self.mpm.n_cap, dtype=np.int32)
         scene_of[:n] = np.repeat(np.arange(len(parts)), np.diff(self.offsets))
         self.mpm.scene_of.from_numpy(scene_of)
@@ -87,6 +97,17 @@ class CuttingSim:
             sdf[b], normal[b] = core_field(self.config, contour)
         self.mpm.core_sdf.from_numpy(sdf)
         self.mpm.core_normal.from_numpy(normal)
+
+    def set_initial_state(
+        self, x: np.ndarray | None = None, v: np.ndarray | None = None, F: np.ndarray | None = None
+    ) -> None:
+        """Override the loaded scenes' starting positions, velocities or deformation gradients."""
+        x0, v0, C0, F0 = self._initial_state
+        dtype = x0.dtype
+        self._initial_state = tuple(
+            old if new is None else np.asarray(new, dtype).reshape(old.shape)
+            for old, new in ((x0, x), (v0, v), (C0, None), (F0, F))
+        )
 
     def _set_knife(self, substep_poses: np.ndarray) -> None:
         """substep_poses: (B_active, S, 3); padded with the last pose to the field's capacity."""
@@ -143,9 +164,45 @@ class CuttingSim:
                 f = 0
             if s + 1 in snapshot_steps:
                 snapshots[s + 1] = self._split(self._read_frame(f)[0])
-        final = self._split(self._read_frame(f)[0])
+        final_x = self._read_frame(f)[0]
+        self._check_bounds(final_x)
+        final = self._split(final_x)
         energy = self.mpm.work.to_numpy()[: self.n_scenes, :n_steps] * self.energy_scale
         return Rollout(energy, final, self.initial, snapshots)
+
+    def advance(self, n_substeps: int, every: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Free evolution from the loaded state with the knife parked far away.
+
+        Returns (positions, velocities) of all particles every `every` substeps, starting
+        with the initial state; for physics checks that need finer time than an action.
+        """
+        self._check_alive()
+        self._set_knife(np.tile(np.array([[[0.0, 10.0, 0.0]]]), (self.n_scenes, 2, 1)))
+        self.mpm.work.fill(0)
+        self._write_frame0(self._initial_state)
+        f, frames = 0, self.mpm.frames
+        states = [self._read_frame(0)[:2]]
+        for i in range(1, n_substeps + 1):
+            self.mpm.substep(f, 0, 0, self.n)
+            f = (f + 1) % frames
+            if frames > 2:
+                self.mpm.copy_frame(f, 0, self.n)
+                f = 0
+            if i % every == 0:
+                states.append(self._read_frame(f)[:2])
+        return states
+
+    def _check_bounds(self, x: np.ndarray) -> None:
+        """Particles that left the grid (or NaN) mean the run is garbage; say what to change."""
+        lo = np.array(self.config.grid_lower)
+        hi = lo + (np.array(self.config.grid_shape) - 1) * self.config.dx
+        bad = ~np.all(np.isfinite(x) & (x > lo + self.config.dx) & (x < hi - self.config.dx), axis=1)
+        if bad.any():
+            scenes = sorted(set(np.searchsorted(self.offsets, np.nonzero(bad)[0], side="right") - 1))
+            raise NinjaError(
+                f"{int(bad.sum())} particles of scene(s) {scenes} left the grid or became NaN; "
+                f"enlarge SimConfig.margin ({self.config.margin}) or lower cfl ({self.config.cfl})"
+            )
 
     def _split(self, array: np.ndarray) -> list[np.ndarray]:
         return [array[self.offsets[b] : self.offsets[b + 1]] for b in range(self.n_scenes)]
@@ -169,6 +226,7 @@ class CuttingSim:
             self._write_frame0(state)
             self._run_chunk(a0, a1)
             state = self._read_frame((a1 - a0) * n_sub)
+        self._check_bounds(state[0])
         energy = m.work.to_numpy()[: self.n_scenes, :n_steps].copy()
         work_grad = np.zeros((c.batch, c.max_actions))
         work_grad[: self.n_scenes, :n_steps] = weights * self.energy_scale

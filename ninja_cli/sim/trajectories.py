@@ -25,7 +25,9 @@ def straight(scene: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
     return start, np.zeros((steps_to_board(scene), 2))
 
 
-def initial_design(scene: SceneConfig, n_actions: int = 60, away_rad: float = -0.471, away_steps: int = 24) -> tuple[np.ndarray, np.ndarray]:
+def initial_design(
+    scene: SceneConfig, n_actions: int = 60, away_rad: float = -0.471, away_steps: int = 24
+) -> tuple[np.ndarray, np.ndarray]:
     """The pre-designed translational, collision-free path of the paper's optimization.
 
     Down and away from the core (θ_v = −0.471 rad, the original's −0.3 × 1.57) for 24
