@@ -45,7 +45,7 @@ def rollout(
     sim = CuttingSim(config)
     sim.load([contour])
     poses = np.asarray(kinematics.poses_from_actions(start, actions))
-    steps = tuple(sorted({int(round(s)) for s in np.linspace(0, len(actions), n_frames)}))
+    steps = tuple(sorted({round(float(s)) for s in np.linspace(0, len(actions), n_frames)}))
     t0 = time.perf_counter()
     result = sim.rollout(poses[None], snapshot_steps=steps)
     seconds = time.perf_counter() - t0
