@@ -162,3 +162,47 @@ def grad_check(
         )
     out.print(table)
     out.print(f"max_rel_err {result.max_rel_err:.2e} ({result.compile_and_run_seconds:.1f} s)")
+
+
+@app.command("bench")
+def bench(
+    with_3d_grad: Annotated[
+        bool, typer.Option("--with-3d-grad", help="Also time the 3D gradient kernels' compile (minutes).")
+    ] = False,
+    json_out: JsonOut = False,
+) -> None:
+    """Throughput vs Taichi's mpm99 example, backward/forward cost, batching, memory, compile times.
+
+    Each measurement runs in its own process. Example: roboninja sim bench --json
+    """
+    from ninja_cli.sim import bench as sim_bench
+
+    with user_errors():
+        results = sim_bench.run_all(
+            on_step=lambda what: err.print(f"[dim]benchmark: {what}…[/dim]"), with_3d_grad=with_3d_grad
+        )
+    if json_out:
+        emit_json(results)
+        return
+    t = results["throughput_2d_f32"]
+    table = Table("measure", "value", "target")
+    table.add_row("2D f32 particle-updates/s, ours", f"{t['ours']['particle_updates_per_s']:.3g}", "")
+    table.add_row("2D f32 particle-updates/s, mpm99", f"{t['mpm99']['particle_updates_per_s']:.3g}", "")
+    table.add_row("ratio ours / mpm99", f"{t['ratio_vs_mpm99']:.2f}", "≥ 0.7")
+    table.add_row("backward / forward (per step)", f"{results['backward_over_forward']:.2f}", "≤ 3")
+    table.add_row(
+        "batch 8 / batch 1 time per step", f"{results['batch']['batch8_over_batch1_time']:.2f}", "≤ 3"
+    )
+    table.add_row(
+        "batch 8 / batch 1, gradient step",
+        f"{results['batch']['gradient_batch8_over_batch1_time']:.2f}",
+        "≤ 3",
+    )
+    table.add_row("peak memory 60 / 10 actions", f"{results['memory']['ratio_60_over_10']:.2f}", "≤ 1.5")
+    for preset, r in results["throughput_3d_f32"].items():
+        table.add_row(
+            f"3D {preset}: s per action ({r['particles']} particles)", f"{r['seconds_per_action']:.2f}", ""
+        )
+    for key, value in results["compile"].items():
+        table.add_row(f"compile {key.removesuffix('_s')}", f"{value:.1f} s", "")
+    out.print(table)

@@ -156,11 +156,16 @@ def _make_class(ti: Any) -> type:
             eps_hat = eps - eps.sum() / self.dim
             eps_norm = ti.sqrt(eps_hat.dot(eps_hat) + 1e-8)
             d_gamma = eps_norm - tau_y / (2.0 * mu)
-            eps_new = eps - ti.max(d_gamma, 0.0) / eps_norm * eps_hat
-            F_yield = U @ self.diag(ti.exp(eps_new)) @ V.transpose()
-            # A blend, not ti.select: selecting between matrix products compiles into a reverse
-            # kernel that loads before it stores (silently wrong gradients).
-            F_new = F_tmp + ti.cast(d_gamma > 0.0, self.real) * (F_yield - F_tmp)
+            F_new = F_tmp
+            if ti.static(self.requires_grad):
+                eps_new = eps - ti.max(d_gamma, 0.0) / eps_norm * eps_hat
+                F_yield = U @ self.diag(ti.exp(eps_new)) @ V.transpose()
+                # A blend, not ti.select or an `if`: both compile into reverse kernels that load
+                # before they store (silently wrong gradients).
+                F_new = F_tmp + ti.cast(d_gamma > 0.0, self.real) * (F_yield - F_tmp)
+            else:
+                if d_gamma > 0.0:  # forward only: most particles do not yield, skip the projection
+                    F_new = U @ self.diag(ti.exp(eps - d_gamma / eps_norm * eps_hat)) @ V.transpose()
             R = U @ V.transpose()
             J = F_new.determinant()
             stress = 2.0 * mu * (F_new - R) @ F_new.transpose() + ti.Matrix.identity(
@@ -242,94 +247,121 @@ def _make_class(ti: Any) -> type:
                         )
                 self.F_tmp.grad[f, p] += U @ inner @ V.transpose()
 
+        # Loop bodies are funcs so the differentiable kernels (one phase each) and the fused
+        # forward-only kernel run the same physics.
+        @ti.func
+        def p2g_particle(self, f, p, F_tmp, U, sig, V):
+            b = self.scene_of[p]
+            base, fx, w = self.stencil(self.x[f, p])
+            F_new, stress = self.elastoplastic(F_tmp, U, sig, V)
+            self.F[(f + 1) % self.frames, p] = F_new
+            mass = self.prm[P_MASS]
+            affine = -self.prm[P_DT] * self.prm[P_VOL] * 4.0 * self.inv_dx**2 * stress + mass * self.C[f, p]
+            momentum = mass * self.v[f, p]
+            for offset in ti.static(ti.grouped(ti.ndrange(*([3] * self.dim)))):
+                dpos = (ti.cast(offset, self.real) - fx) / self.inv_dx
+                wt = 1.0
+                for d in ti.static(range(self.dim)):
+                    wt *= w[offset[d]][d]
+                self.grid_mv[f, b, base + offset] += wt * (momentum + affine @ dpos)
+                self.grid_m[f, b, base + offset] += wt * mass
+
+        @ti.func
+        def grid_node(self, f, g, s, J):
+            dt = self.prm[P_DT]
+            b = J[0]
+            node = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
+            m = self.grid_m[f, J]
+            active = m > self.prm[P_MASS_EPS]
+            pos = self.lower + ti.cast(node, self.real) / self.inv_dx
+            gravity = ti.Vector.unit(self.dim, 1, self.real) * (self.prm[P_GRAVITY] * dt)
+            v0 = self.grid_mv[f, J] / ti.max(m, self.prm[P_MASS_EPS]) + gravity
+            zero = ti.Vector.zero(self.real, self.dim)
+            up = ti.Vector.unit(self.dim, 1, self.real)
+            left = -ti.Vector.unit(self.dim, 0, self.real)
+            board_sdf = pos[1] - self.prm[P_BOARD_Y]
+            v1 = collide(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0)
+            support_sdf = self.prm[P_SUPPORT_X] - pos[0]
+            v2 = collide(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0)
+            v3 = collide(v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0)
+            # knife: rigid motion from pose g to pose g + 1 over this substep
+            k0, k1 = self.knife[b, g], self.knife[b, g + 1]
+            c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
+            c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
+            rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
+            q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
+            moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
+            vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
+            sdf_k, n_local = self.knife_sdf(q)
+            n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
+            vk = self.lift(vk2)
+            v4 = collide(v3, self.lift(n2), self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
+            self.work[b, s] += ti.select(active, m * (v4 - v3).dot(vk), 0.0)  # impulse · knife velocity
+            v5 = ti.Vector(
+                [
+                    ti.select(
+                        (node[d] < 2 and v4[d] < 0.0)
+                        or (node[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
+                        0.0,
+                        v4[d],
+                    )
+                    for d in ti.static(range(self.dim))
+                ]
+            )
+            self.grid_v[f, J] = ti.select(active, v5, zero)
+
+        @ti.func
+        def g2p_particle(self, f, p):
+            b = self.scene_of[p]
+            base, fx, w = self.stencil(self.x[f, p])
+            new_v = ti.Vector.zero(self.real, self.dim)
+            new_C = ti.Matrix.zero(self.real, self.dim, self.dim)
+            for offset in ti.static(ti.grouped(ti.ndrange(*([3] * self.dim)))):
+                dpos = ti.cast(offset, self.real) - fx
+                wt = 1.0
+                for d in ti.static(range(self.dim)):
+                    wt *= w[offset[d]][d]
+                gv = self.grid_v[f, b, base + offset]
+                new_v += wt * gv
+                new_C += 4.0 * self.inv_dx * wt * gv.outer_product(dpos)
+            nf = (f + 1) % self.frames
+            self.v[nf, p] = new_v
+            self.C[nf, p] = new_C
+            self.x[nf, p] = self.x[f, p] + self.prm[P_DT] * new_v
+
         @ti.kernel
         def p2g(self, f: ti.i32, n: ti.i32):
             for p in range(n):
-                b = self.scene_of[p]
-                base, fx, w = self.stencil(self.x[f, p])
-                F_new, stress = self.elastoplastic(
-                    self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p]
-                )
-                self.F[(f + 1) % self.frames, p] = F_new
-                mass = self.prm[P_MASS]
-                affine = (
-                    -self.prm[P_DT] * self.prm[P_VOL] * 4.0 * self.inv_dx**2 * stress + mass * self.C[f, p]
-                )
-                momentum = mass * self.v[f, p]
-                for offset in ti.static(ti.grouped(ti.ndrange(*([3] * self.dim)))):
-                    dpos = (ti.cast(offset, self.real) - fx) / self.inv_dx
-                    wt = 1.0
-                    for d in ti.static(range(self.dim)):
-                        wt *= w[offset[d]][d]
-                    self.grid_mv[f, b, base + offset] += wt * (momentum + affine @ dpos)
-                    self.grid_m[f, b, base + offset] += wt * mass
+                self.p2g_particle(f, p, self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p])
 
         @ti.kernel
         def grid_update(self, f: ti.i32, g: ti.i32, s: ti.i32):
             for J in ti.grouped(self.core_sdf):
-                dt = self.prm[P_DT]
-                b = J[0]
-                node = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
-                m = self.grid_m[f, J]
-                active = m > self.prm[P_MASS_EPS]
-                pos = self.lower + ti.cast(node, self.real) / self.inv_dx
-                v0 = self.grid_mv[f, J] / ti.max(m, self.prm[P_MASS_EPS]) + ti.Vector.unit(
-                    self.dim, 1, self.real
-                ) * (self.prm[P_GRAVITY] * dt)
-                zero = ti.Vector.zero(self.real, self.dim)
-                up = ti.Vector.unit(self.dim, 1, self.real)
-                left = -ti.Vector.unit(self.dim, 0, self.real)
-                board_sdf = pos[1] - self.prm[P_BOARD_Y]
-                v1 = collide(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0)
-                support_sdf = self.prm[P_SUPPORT_X] - pos[0]
-                v2 = collide(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0)
-                v3 = collide(v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0)
-                # knife: rigid motion from pose g to pose g + 1 over this substep
-                k0, k1 = self.knife[b, g], self.knife[b, g + 1]
-                c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
-                c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
-                rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
-                q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
-                moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
-                vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
-                sdf_k, n_local = self.knife_sdf(q)
-                n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
-                vk = self.lift(vk2)
-                nk = self.lift(n2)
-                v4 = collide(v3, nk, self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
-                self.work[b, s] += ti.select(active, m * (v4 - v3).dot(vk), 0.0)
-                v5 = ti.Vector(
-                    [
-                        ti.select(
-                            (node[d] < 2 and v4[d] < 0.0)
-                            or (node[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
-                            0.0,
-                            v4[d],
-                        )
-                        for d in ti.static(range(self.dim))
-                    ]
-                )
-                self.grid_v[f, J] = ti.select(active, v5, zero)
+                self.grid_node(f, g, s, J)
 
         @ti.kernel
         def g2p(self, f: ti.i32, n: ti.i32):
             for p in range(n):
-                b = self.scene_of[p]
-                base, fx, w = self.stencil(self.x[f, p])
-                new_v = ti.Vector.zero(self.real, self.dim)
-                new_C = ti.Matrix.zero(self.real, self.dim, self.dim)
-                for offset in ti.static(ti.grouped(ti.ndrange(*([3] * self.dim)))):
-                    dpos = ti.cast(offset, self.real) - fx
-                    wt = 1.0
-                    for d in ti.static(range(self.dim)):
-                        wt *= w[offset[d]][d]
-                    gv = self.grid_v[f, b, base + offset]
-                    new_v += wt * gv
-                    new_C += 4.0 * self.inv_dx * wt * gv.outer_product(dpos)
-                nf = (f + 1) % self.frames
-                self.v[nf, p] = new_v
-                self.C[nf, p] = new_C
-                self.x[nf, p] = self.x[f, p] + self.prm[P_DT] * new_v
+                self.g2p_particle(f, p)
+
+        @ti.kernel
+        def substep_fused(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32):
+            """A whole substep in one launch, for rollouts without gradients (launches cost
+            ~0.1 ms each on a CPU, as much as a small scene's physics)."""
+            for J in ti.grouped(self.core_sdf):
+                self.grid_m[f, J] = 0.0
+                self.grid_mv[f, J] = ti.Vector.zero(self.real, self.dim)
+            for p in range(n):
+                F_tmp = (ti.Matrix.identity(self.real, self.dim) + self.prm[P_DT] * self.C[f, p]) @ self.F[
+                    f, p
+                ]
+                U, S, V = ti.svd(F_tmp, self.real)
+                sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
+                self.p2g_particle(f, p, F_tmp, U, sig, V)
+            for J in ti.grouped(self.core_sdf):
+                self.grid_node(f, g, s, J)
+            for p in range(n):
+                self.g2p_particle(f, p)
 
         # ---- state transfer ----------------------------------------------------------------
         @ti.kernel
@@ -451,6 +483,9 @@ def _make_class(ti: Any) -> type:
 
         def substep(self, f: int, g: int, s: int, n: int) -> None:
             """Advance frame f by one substep (global substep g, inside action step s)."""
+            if not self.requires_grad:
+                self.substep_fused(f, g, s, n)
+                return
             self.clear_grid(f)
             self.trial_F(f, n)
             self.svd(f, n)

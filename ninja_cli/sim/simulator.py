@@ -9,6 +9,7 @@ back-propagated, so memory is bounded by one chunk whatever the horizon.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -49,6 +50,7 @@ class CuttingSim:
         self.n = 0
         self.offsets = np.zeros(1, dtype=np.int64)
         self.n_scenes = 0
+        self.last_timing: dict[str, float] = {}  # phases of the last energy_and_grad call
 
     @property
     def depth(self) -> float:
@@ -219,6 +221,7 @@ class CuttingSim:
         m.work.fill(0)
         m.knife.grad.fill(0)
         chunks = [(a, min(a + c.chunk_actions, n_steps)) for a in range(0, n_steps, c.chunk_actions)]
+        t0 = time.perf_counter()
         checkpoints = []
         state = self._initial_state
         for a0, a1 in chunks:  # forward: keep only the chunk boundaries
@@ -228,6 +231,7 @@ class CuttingSim:
             state = self._read_frame((a1 - a0) * n_sub)
         self._check_bounds(state[0])
         energy = m.work.to_numpy()[: self.n_scenes, :n_steps].copy()
+        t1 = time.perf_counter()
         work_grad = np.zeros((c.batch, c.max_actions))
         work_grad[: self.n_scenes, :n_steps] = weights * self.energy_scale
         carry = None
@@ -244,6 +248,7 @@ class CuttingSim:
                     m.substep_grad((s - a0) * n_sub + j, s * n_sub + j, s, self.n)
             carry = self._read_frame_grad(0)
         grad = m.knife.grad.to_numpy()[: self.n_scenes, : sub.shape[1]].astype(np.float64)
+        self.last_timing = {"forward_s": t1 - t0, "backward_s": time.perf_counter() - t1}
         return energy * self.energy_scale, grad
 
     def _run_chunk(self, a0: int, a1: int) -> None:
