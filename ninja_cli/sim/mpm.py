@@ -201,26 +201,14 @@ def _make_class(ti: Any) -> type:
             return s_all, m_all
 
         # ---- kernels: one substep ----------------------------------------------------------
-        @ti.kernel
-        def clear_grid(self, f: ti.i32):
-            for J in ti.grouped(self.core_sdf):
-                self.grid_m[f, J] = 0.0
-                self.grid_mv[f, J] = ti.Vector.zero(self.real, self.dim)
-
+        # Per-phase kernels: never launched forward (the fused kernel does that); their `.grad`
+        # adjoints, run in reverse order, are the backward pass.
         @ti.kernel
         def trial_F(self, f: ti.i32, n: ti.i32):
             for p in range(n):
                 self.F_tmp[f, p] = (
                     ti.Matrix.identity(self.real, self.dim) + self.prm[P_DT] * self.C[f, p]
                 ) @ self.F[f, p]
-
-        @ti.kernel
-        def svd(self, f: ti.i32, n: ti.i32):
-            for p in range(n):
-                U, S, V = ti.svd(self.F_tmp[f, p], self.real)
-                self.U[f, p] = U
-                self.sig[f, p] = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
-                self.V[f, p] = V
 
         @ti.kernel
         def svd_grad(self, f: ti.i32, n: ti.i32):
@@ -346,17 +334,22 @@ def _make_class(ti: Any) -> type:
 
         @ti.kernel
         def substep_fused(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32):
-            """A whole substep in one launch, for rollouts without gradients (launches cost
-            ~0.1 ms each on a CPU, as much as a small scene's physics)."""
+            """A whole substep in one launch (launches cost ~0.1 ms each on a CPU, as much as a
+            small scene's physics). With gradients enabled it also stores the intermediates
+            that the per-phase `.grad` kernels read, so forward and recompute both use it."""
             for J in ti.grouped(self.core_sdf):
                 self.grid_m[f, J] = 0.0
                 self.grid_mv[f, J] = ti.Vector.zero(self.real, self.dim)
             for p in range(n):
-                F_tmp = (ti.Matrix.identity(self.real, self.dim) + self.prm[P_DT] * self.C[f, p]) @ self.F[
-                    f, p
-                ]
+                eye = ti.Matrix.identity(self.real, self.dim)
+                F_tmp = (eye + self.prm[P_DT] * self.C[f, p]) @ self.F[f, p]
                 U, S, V = ti.svd(F_tmp, self.real)
                 sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
+                if ti.static(self.requires_grad):
+                    self.F_tmp[f, p] = F_tmp
+                    self.U[f, p] = U
+                    self.sig[f, p] = sig
+                    self.V[f, p] = V
                 self.p2g_particle(f, p, F_tmp, U, sig, V)
             for J in ti.grouped(self.core_sdf):
                 self.grid_node(f, g, s, J)
@@ -483,15 +476,7 @@ def _make_class(ti: Any) -> type:
 
         def substep(self, f: int, g: int, s: int, n: int) -> None:
             """Advance frame f by one substep (global substep g, inside action step s)."""
-            if not self.requires_grad:
-                self.substep_fused(f, g, s, n)
-                return
-            self.clear_grid(f)
-            self.trial_F(f, n)
-            self.svd(f, n)
-            self.p2g(f, n)
-            self.grid_update(f, g, s)
-            self.g2p(f, n)
+            self.substep_fused(f, g, s, n)
 
         def substep_grad(self, f: int, g: int, s: int, n: int) -> None:
             """Back-propagate through substep f, whose forward values are stored in frame f."""
