@@ -52,13 +52,20 @@ def polygon_distance(points: torch.Tensor, contour: np.ndarray) -> torch.Tensor:
     return sign * dist
 
 
+# The original measured core distances in raw-mesh units, world / 0.15 (original-code-facts
+# §1.5). Distances here are in world units; dividing by this length before the 4th power keeps
+# the paper's collision weight η_col = 2e4 as strong as it was.
+ORIGINAL_SDF_UNIT = 0.15
+
+
 def collision_loss(
     poses: torch.Tensor, contour: np.ndarray, scene: SceneConfig, n_points: int = 5, power: int = 4
 ) -> torch.Tensor:
-    """L_col = (1/T) Σ_i Σ_k [(margin − φ(q_ik))⁺]^k over blade points q_ik of poses 1..T."""
+    """L_col = (1/T) Σ_i Σ_k [(margin − φ(q_ik))⁺ / 0.15]^k over blade points q_ik of poses 1..T."""
     points = kinematics.blade_points(poses[1:], n_points, scene.blade_height).reshape(-1, 2)
     phi = polygon_distance(points, contour)
-    return torch.relu(scene.collision_margin - phi).pow(power).sum() / (poses.shape[0] - 1)
+    penetration = torch.relu(scene.collision_margin - phi) / ORIGINAL_SDF_UNIT
+    return penetration.pow(power).sum() / (poses.shape[0] - 1)
 
 
 def pre_contact_losses(

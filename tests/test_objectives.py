@@ -54,7 +54,7 @@ def test_collision_loss_for_a_blade_parallel_to_a_face() -> None:
         [[0.46 - d, 0.2, 0.0], [0.46 - d, 0.06, 0.0], [0.46 - d, 0.07, 0.0]], dtype=torch.float64
     )
     loss = objectives.collision_loss(poses, SQUARE, SCENE)
-    expected = 2 * 5 * (SCENE.collision_margin - d) ** 4 / 2
+    expected = 2 * 5 * ((SCENE.collision_margin - d) / objectives.ORIGINAL_SDF_UNIT) ** 4 / 2
     assert float(loss) == pytest.approx(expected, rel=1e-9)
 
 

@@ -69,7 +69,35 @@ CORES = Schema(
     description="core contours, masks, SDF images and extruded meshes",
 )
 
-SCHEMAS: dict[str, Schema] = {s.kind: s for s in (CORES,)}
+DEMOS = Schema(
+    kind="demos",
+    version=1,
+    arrays={
+        # diffusion_policy ReplayBuffer layout: time-major, concatenated over episodes
+        "data/pose": ArraySpec("float64", 2),  # (N, 3) knife pose before each action (x, y, θ)
+        "data/action": ArraySpec("float64", 2),  # (N, 2) (θ_k, θ_v), radians
+        "data/energy": ArraySpec("float64", 1),  # (N,) energy of each action step
+        "meta/episode_ends": ArraySpec("int64", 1),
+        "meta/core_index": ArraySpec("int64", 1),  # index into the parent cores dataset
+        "meta/final_pose": ArraySpec("float64", 2),  # (n, 3)
+        "meta/loss": ArraySpec("float64", 2),  # (n, K) final loss terms, names in attrs["terms"]
+        "meta/cut_geometric": ArraySpec("float64", 1),
+        "meta/cut_physical": ArraySpec("float64", 1),
+        "meta/initial_cut_geometric": ArraySpec("float64", 1),
+        "meta/collisions": ArraySpec("int64", 1),
+        "meta/energy_total": ArraySpec("float64", 1),
+        "meta/energy_max": ArraySpec("float64", 1),
+        "meta/lr": ArraySpec("float64", 1),  # learning rate that succeeded (halved on retries)
+        "history/loss": ArraySpec("float64", 3),  # (n, iters, K) every loss term per iteration
+        "history/tail_actions": ArraySpec("float64", 4),  # (n, tail, T, 2) last iterations' actions
+        "history/tail_starts": ArraySpec("float64", 3),  # (n, tail, 3)
+    },
+    attrs=("terms", "failures", "scene"),
+    regenerate="roboninja optimize-demos",
+    description="optimized expert cutting trajectories, one per train core",
+)
+
+SCHEMAS: dict[str, Schema] = {s.kind: s for s in (CORES, DEMOS)}
 
 
 def schema_for(kind: str) -> Schema:
