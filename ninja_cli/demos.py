@@ -12,20 +12,32 @@ from ninja_cli.store.store import Dataset
 from ninja_cli.trajopt import TERMS, DemoResult
 
 RESULT_ARRAYS = ("start", "actions", "poses", "energy", "history", "tail_actions", "tail_starts")
-RESULT_SCALARS = ("core_index", "geometric_cut", "physical_cut", "collisions", "lr", "failed", "initial_geometric_cut")
+RESULT_SCALARS = (
+    "core_index",
+    "geometric_cut",
+    "physical_cut",
+    "collisions",
+    "lr",
+    "failed",
+    "initial_geometric_cut",
+)
 
 
 def result_to_part(result: DemoResult) -> tuple[dict[str, np.ndarray], dict]:
     """A DemoResult as (arrays, metadata), for the resumable run area."""
-    return ({k: np.asarray(getattr(result, k)) for k in RESULT_ARRAYS},
-            {k: getattr(result, k) for k in RESULT_SCALARS})
+    return (
+        {k: np.asarray(getattr(result, k)) for k in RESULT_ARRAYS},
+        {k: getattr(result, k) for k in RESULT_SCALARS},
+    )
 
 
 def result_from_part(arrays: dict[str, np.ndarray], meta: dict) -> DemoResult:
     return DemoResult(**{k: arrays[k] for k in RESULT_ARRAYS}, **meta)
 
 
-def write_demos(w: DatasetWriter, results: list[DemoResult], failures: list[dict], scene: SceneConfig) -> None:
+def write_demos(
+    w: DatasetWriter, results: list[DemoResult], failures: list[dict], scene: SceneConfig
+) -> None:
     """Stack demos (ordered by core index) into the ReplayBuffer layout."""
     results = sorted(results, key=lambda r: r.core_index)
     lengths = [len(r.actions) for r in results]

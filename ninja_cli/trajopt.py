@@ -17,9 +17,11 @@ so each demo's result is the same whatever batch it ran in (to float round-off).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import shapely
@@ -27,6 +29,7 @@ import torch
 
 from ninja_cli import kinematics, objectives
 from ninja_cli.config import SceneConfig
+from ninja_cli.sim.config import SimConfig
 from ninja_cli.sim.simulator import CuttingSim
 from ninja_cli.sim.trajectories import initial_design
 
@@ -86,7 +89,9 @@ def initial_parameters(cfg: TrajOptConfig, scene: SceneConfig) -> tuple[np.ndarr
     return actions / ANGLE_SCALE, 2.0 * (start[0] - lo) / (hi - lo) - 1.0
 
 
-def decode(u: torch.Tensor, ux: torch.Tensor, cfg: TrajOptConfig, scene: SceneConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def decode(
+    u: torch.Tensor, ux: torch.Tensor, cfg: TrajOptConfig, scene: SceneConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(start (3,), actions (T, 2)) from normalized parameters."""
     lo, hi = cfg.start_x_bounds
     x0 = lo + (ux + 1.0) * 0.5 * (hi - lo)
@@ -165,8 +170,14 @@ def optimize_batch(
             e_term = float(energy[b].sum()) / (ORIGINAL_SUBSTEPS * T)
             total = cut + cfg.collision_weight * col + cfg.rotation_weight * rot + cfg.move_weight * move
             totals.append(total)
-            history[b, it] = [float(total.detach()) + cfg.energy_weight * e_term, float(cut.detach()),
-                              float(col.detach()), e_term, float(rot.detach()), float(move.detach())]
+            history[b, it] = [
+                float(total.detach()) + cfg.energy_weight * e_term,
+                float(cut.detach()),
+                float(col.detach()),
+                e_term,
+                float(rot.detach()),
+                float(move.detach()),
+            ]
         kinematic = torch.stack(totals).sum()
         # the energy term's gradient comes from the simulator, through the substep poses
         (kinematic + (sub * torch.as_tensor(sub_grad)).sum()).backward()
@@ -193,22 +204,33 @@ def optimize_batch(
     results = []
     final_starts = tail_starts[:, -1]
     final_actions = tail_actions[:, -1]
-    final_poses = np.stack([np.asarray(kinematics.poses_from_actions(s, a)) for s, a in zip(final_starts, final_actions, strict=True)])
+    final_poses = np.stack(
+        [
+            np.asarray(kinematics.poses_from_actions(s, a))
+            for s, a in zip(final_starts, final_actions, strict=True)
+        ]
+    )
     rollout = sim.rollout(final_poses)
     init_start, init_actions = initial_design(scene, n_actions=T)
     init_poses = np.asarray(kinematics.poses_from_actions(init_start, init_actions))
     for b in range(n):
         results.append(
             DemoResult(
-                core_index=core_indices[b], start=final_starts[b], actions=final_actions[b], poses=final_poses[b],
-                energy=rollout.energy[b].astype(np.float64), history=history[b], tail_actions=tail_actions[b],
+                core_index=core_indices[b],
+                start=final_starts[b],
+                actions=final_actions[b],
+                poses=final_poses[b],
+                energy=rollout.energy[b].astype(np.float64),
+                history=history[b],
+                tail_actions=tail_actions[b],
                 tail_starts=tail_starts[b],
                 geometric_cut=objectives.geometric_cut_ratio(final_poses[b], contours[b], scene),
                 physical_cut=objectives.physical_cut_ratio(
                     rollout.initial_positions[b], rollout.positions[b], final_poses[b], contours[b], scene
                 ),
                 collisions=count_collisions(final_poses[b], contours[b], scene),
-                lr=float(lr[b]), failed=failed[b],
+                lr=float(lr[b]),
+                failed=failed[b],
                 initial_geometric_cut=objectives.geometric_cut_ratio(init_poses, contours[b], scene),
             )
         )
@@ -216,4 +238,48 @@ def optimize_batch(
 
 
 def is_finite_result(result: DemoResult) -> bool:
-    return not result.failed and bool(np.all(np.isfinite(result.actions))) and math.isfinite(result.geometric_cut)
+    return (
+        not result.failed
+        and bool(np.all(np.isfinite(result.actions)))
+        and math.isfinite(result.geometric_cut)
+    )
+
+
+_SIMS: dict[Any, CuttingSim] = {}
+
+
+def run_job(
+    core_indices: list[int],
+    contours: list[np.ndarray],
+    sim_config: SimConfig,
+    cfg: TrajOptConfig,
+    scene: SceneConfig,
+    threads: int = 0,
+    max_retries: int = 2,
+    on_iter: Callable[[int, np.ndarray], None] | None = None,
+) -> list[DemoResult]:
+    """A worker's unit: optimize a batch of demos; demos that diverge are retried alone with
+    half the learning rate, up to `max_retries` times, and returned with `failed` set if they
+    never converge. The simulator is built once per process and reused for later jobs."""
+    key = dataclasses.replace(sim_config, threads=threads)
+    if key not in _SIMS:
+        _SIMS[key] = CuttingSim(key, requires_grad=True)
+    sim = _SIMS[key]
+    results = optimize_batch(sim, contours, core_indices, cfg, scene, on_iter=on_iter)
+    for attempt in range(1, max_retries + 1):
+        redo = [i for i, r in enumerate(results) if not is_finite_result(r)]
+        if not redo:
+            break
+        retried = optimize_batch(
+            sim,
+            [contours[i] for i in redo],
+            [core_indices[i] for i in redo],
+            cfg,
+            scene,
+            lrs=[cfg.lr * 0.5**attempt] * len(redo),
+        )
+        for i, r in zip(redo, retried, strict=True):
+            if not is_finite_result(r):
+                r.failed = f"{results[i].failed}; retry at lr {cfg.lr * 0.5**attempt:g}: {r.failed or 'non-finite result'}"
+            results[i] = r
+    return results

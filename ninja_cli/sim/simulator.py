@@ -236,8 +236,9 @@ class CuttingSim:
         work_grad[: self.n_scenes, :n_steps] = weights * self.energy_scale
         carry = None
         for (a0, a1), start in zip(reversed(chunks), reversed(checkpoints), strict=True):
-            self._write_frame0(start)
-            self._run_chunk(a0, a1)  # recompute, storing every frame of the chunk
+            if carry is not None:  # the last chunk's frames are still there from the forward pass
+                self._write_frame0(start)
+                self._run_chunk(a0, a1)  # recompute, storing every frame of the chunk
             m.clear_grads()
             m.work.grad.from_numpy(work_grad.astype(m.work.grad.to_numpy().dtype))
             last = (a1 - a0) * n_sub

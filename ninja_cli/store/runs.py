@@ -54,7 +54,11 @@ class RunDir:
         return {p.stem for p in self.path.glob("*.npz") if not p.name.startswith(".")}
 
     def remove(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)
+        self.remove_path(self.path)
+
+    @staticmethod
+    def remove_path(path: Path) -> None:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

@@ -1,0 +1,196 @@
+"""optimize-demos: the optimizer, executors, kill-and-resume, divergence, bad inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ninja_cli import trajopt
+from ninja_cli.config import CoresConfig, Preset, SceneConfig, cores_preset
+from ninja_cli.demos import DemoSet
+from ninja_cli.errors import NinjaError
+from ninja_cli.executors import Executor
+from ninja_cli.geometry.generate import generate_core
+from ninja_cli.sim.simulator import CuttingSim
+from ninja_cli.store import Store
+from ninja_cli.store.runs import RUNS_DIR
+from stages import gen_cores, optimize_demos
+from tests.test_cli import one_line_error
+
+SCENE = SceneConfig()
+TRAJ, SIM, _ = optimize_demos.optimize_preset(Preset.tiny)
+
+
+@pytest.fixture()
+def two_core_store(tmp_path: Path) -> Store:
+    store = Store(tmp_path / "data")
+    gen_cores.run(store, dataclasses.replace(cores_preset(Preset.tiny), n_train=2, n_eval=0, n_ood=0), SCENE)
+    return store
+
+
+def test_optimizer_lowers_the_loss_and_beats_the_initial_path() -> None:
+    contour = generate_core(CoresConfig(), SCENE, "train", "spline3", 0).contour
+    sim = CuttingSim(dataclasses.replace(SIM, batch=1), requires_grad=True)
+    cfg = dataclasses.replace(TRAJ, iters=6)
+    [result] = trajopt.optimize_batch(sim, [contour], [0], cfg, SCENE)
+    total = result.history[:, 0]
+    assert total[-1] < 0.9 * total[0]
+    assert result.geometric_cut > result.initial_geometric_cut + 0.05
+    assert result.collisions == 0 and not result.failed
+    assert np.allclose(np.linalg.norm(np.diff(result.poses[:, :2], axis=0), axis=1), SCENE.step_length)
+    assert cfg.start_x_bounds[0] <= result.start[0] <= cfg.start_x_bounds[1]
+
+
+def test_a_demo_does_not_depend_on_its_batch() -> None:
+    contours = [generate_core(CoresConfig(), SCENE, "train", "spline3", i).contour for i in range(2)]
+    cfg = dataclasses.replace(TRAJ, iters=2)
+    sim = CuttingSim(dataclasses.replace(SIM, batch=2), requires_grad=True)
+    together = trajopt.optimize_batch(sim, contours, [0, 1], cfg, SCENE)
+    alone = trajopt.optimize_batch(sim, contours[1:], [1], cfg, SCENE)
+    assert np.allclose(together[1].actions, alone[0].actions, atol=1e-5)  # f32 round-off, through Adam
+    assert np.allclose(together[1].history, alone[0].history, rtol=1e-4)
+
+
+def test_divergence_is_retried_at_half_the_learning_rate(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A loss that is NaN once is retried and converges; one that stays NaN is reported."""
+    contours = [generate_core(CoresConfig(), SCENE, "train", "spline3", i).contour for i in range(2)]
+    real = trajopt.objectives.cut_loss
+    calls = {"n": 0}
+
+    def flaky(poses: torch.Tensor, scene: SceneConfig) -> torch.Tensor:
+        calls["n"] += 1
+        value = real(poses, scene)
+        return value * float("nan") if calls["n"] == 1 else value  # only the very first evaluation
+
+    monkeypatch.setattr(trajopt.objectives, "cut_loss", flaky)
+    cfg = dataclasses.replace(TRAJ, iters=2)
+    [result] = trajopt.run_job([0], contours[:1], SIM, cfg, SCENE)
+    assert not result.failed and result.lr == pytest.approx(cfg.lr / 2)
+
+    monkeypatch.setattr(
+        trajopt.objectives, "cut_loss", lambda poses, scene: real(poses, scene) * float("nan")
+    )
+    [result] = trajopt.run_job([0], contours[:1], SIM, cfg, SCENE, max_retries=1)
+    assert "non-finite" in result.failed and "retry at lr" in result.failed
+
+
+def test_failed_demos_block_the_commit_unless_allowed(
+    two_core_store: Store, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = trajopt.optimize_batch
+
+    def one_fails(sim, contours, core_indices, cfg, scene, lrs=None, on_iter=None):
+        results = real(sim, contours, core_indices, cfg, scene, lrs, on_iter)
+        for r in results:
+            if r.core_index == 1:
+                r.failed = "loss exploded at iteration 0"
+        return results
+
+    monkeypatch.setattr(trajopt, "optimize_batch", one_fails)
+    traj = dataclasses.replace(TRAJ, iters=1)
+    settings = optimize_demos.RunSettings(batch=2)
+    with pytest.raises(NinjaError, match=r"1 demo\(s\) failed .*core 1.*--max-failures 1"):
+        optimize_demos.run(two_core_store, "cores@latest", traj, SIM, settings, [])
+    assert two_core_store.versions("demos") == []
+    [summary] = optimize_demos.run(
+        two_core_store, "cores@latest", traj, SIM, dataclasses.replace(settings, max_failures=1), []
+    )
+    assert summary.demos == 1 and summary.failures[0]["core_index"] == 1
+    assert summary.resumed == 2  # both demos were already done by the first call
+    demos = DemoSet(two_core_store.open(summary.ref))
+    assert demos.dataset.attrs["failures"][0]["reason"].startswith("loss exploded")
+
+
+def _demos_arrays(store: Store, ref: str) -> dict[str, np.ndarray]:
+    g = store.open(ref).group
+    return {k: g[k][...] for k in ("data/action", "data/pose", "meta/cut_geometric", "history/loss")}
+
+
+def test_executors_agree(two_core_store: Store, tmp_path: Path) -> None:
+    """In-process, two spawned workers and a local Ray cluster give the same demos."""
+    traj = dataclasses.replace(TRAJ, iters=2)
+    refs = {}
+    for name, settings in {
+        "inline": optimize_demos.RunSettings(batch=1, workers=1),
+        "spawn": optimize_demos.RunSettings(batch=1, workers=2),
+        "ray": optimize_demos.RunSettings(executor=Executor.ray, batch=1, workers=2),
+    }.items():
+        [summary] = optimize_demos.run(two_core_store, "cores@latest", traj, SIM, settings, [])
+        refs[name] = summary.ref
+    base = _demos_arrays(two_core_store, refs["inline"])
+    for name in ("spawn", "ray"):
+        other = _demos_arrays(two_core_store, refs[name])
+        for key in base:
+            assert np.allclose(base[key], other[key], rtol=1e-4, atol=1e-5), (name, key)
+
+
+def _cli(data: Path, *extra: str) -> list[str]:
+    exe = Path(sys.executable).with_name("roboninja")
+    return [
+        str(exe),
+        "optimize-demos",
+        "--preset",
+        "tiny",
+        "--iters",
+        "2",
+        "--batch",
+        "1",
+        "--data-dir",
+        str(data),
+        "--json",
+        *extra,
+    ]
+
+
+def test_kill_and_resume_matches_an_uninterrupted_run(tmp_path: Path) -> None:
+    """SIGKILL after the first demo is saved; the rerun finishes the rest and the committed
+    dataset equals an uninterrupted run's."""
+    stores = {}
+    for name in ("killed", "clean"):
+        stores[name] = Store(tmp_path / name)
+        gen_cores.run(
+            stores[name], dataclasses.replace(cores_preset(Preset.tiny), n_train=3, n_eval=0, n_ood=0), SCENE
+        )
+    proc = subprocess.Popen(_cli(stores["killed"].root), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    runs = stores["killed"].root / RUNS_DIR
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(runs.glob("*/demo_*.npz")):
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(30)
+    assert stores["killed"].versions("demos") == []
+    saved = len(list(runs.glob("*/demo_*.npz")))
+    assert 1 <= saved < 3
+    resumed = subprocess.run(_cli(stores["killed"].root), capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    summary = json.loads(resumed.stdout)
+    assert summary["resumed"] == saved and summary["demos"] == 3
+    clean = subprocess.run(_cli(stores["clean"].root), capture_output=True, text=True, timeout=600)
+    assert clean.returncode == 0, clean.stderr[-2000:]
+    a = _demos_arrays(stores["killed"], "demos@v1")
+    b = _demos_arrays(stores["clean"], "demos@v1")
+    for key in a:
+        assert np.allclose(a[key], b[key], rtol=1e-4, atol=1e-5), key
+    assert not list(runs.glob("*"))  # the run area is gone once committed
+
+
+def test_bad_inputs(cli, tmp_path: Path) -> None:
+    data = tmp_path / "d"
+    core = tmp_path / "c.csv"
+    core.write_text("0.46,0.05\n0.54,0.05\n0.54,0.13\n0.46,0.13\n")
+    assert cli("import-cores", core, "--data-dir", data, "--resolution", "16").exit_code == 0
+    one_line_error(cli("optimize-demos", "--preset", "tiny", "--data-dir", data), "no train split")
+    one_line_error(cli("optimize-demos", "--cores", "cores@v5", "--data-dir", data), "no such version")
+    one_line_error(cli("optimize-demos", "--workers", "0", "--data-dir", data), "--workers")
+    one_line_error(cli("optimize-demos", "--lr", "-1", "--data-dir", data), "lr")
