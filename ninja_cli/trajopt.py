@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -79,7 +79,6 @@ class DemoResult:
     lr: float
     failed: str = ""  # why the optimization failed, empty if it did not
     initial_geometric_cut: float = 0.0
-    extra: dict = field(default_factory=dict)
 
 
 def initial_parameters(cfg: TrajOptConfig, scene: SceneConfig) -> tuple[np.ndarray, float]:

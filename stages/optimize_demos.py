@@ -34,7 +34,7 @@ def optimize_preset(preset: Preset) -> tuple[TrajOptConfig, SimConfig, int]:
     if preset is Preset.tiny:
         return TrajOptConfig(iters=3), dataclasses.replace(sim_preset(Preset.tiny), max_actions=60), 4
     if preset is Preset.quick:
-        return TrajOptConfig(iters=40), dataclasses.replace(sim_preset(Preset.tiny), max_actions=60), 6
+        return TrajOptConfig(iters=60), dataclasses.replace(sim_preset(Preset.tiny), max_actions=60), 6
     return TrajOptConfig(iters=300), dataclasses.replace(sim_preset(Preset.paper), max_actions=60), 8
 
 

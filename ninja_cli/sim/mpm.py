@@ -366,10 +366,14 @@ def _make_class(ti: Any) -> type:
                 self.F[dst, p] = self.F[src, p]
 
         @ti.kernel
-        def read_state(
+        def _read(
             self,
             f: ti.i32,
             n: ti.i32,
+            X: ti.template(),
+            V: ti.template(),
+            Cf: ti.template(),
+            Ff: ti.template(),
             x: ti.types.ndarray(),
             v: ti.types.ndarray(),
             C: ti.types.ndarray(),
@@ -377,17 +381,21 @@ def _make_class(ti: Any) -> type:
         ):
             for p in range(n):
                 for i in ti.static(range(self.dim)):
-                    x[p, i] = self.x[f, p][i]
-                    v[p, i] = self.v[f, p][i]
+                    x[p, i] = X[f, p][i]
+                    v[p, i] = V[f, p][i]
                     for j in ti.static(range(self.dim)):
-                        C[p, i, j] = self.C[f, p][i, j]
-                        F[p, i, j] = self.F[f, p][i, j]
+                        C[p, i, j] = Cf[f, p][i, j]
+                        F[p, i, j] = Ff[f, p][i, j]
 
         @ti.kernel
-        def write_state(
+        def _write(
             self,
             f: ti.i32,
             n: ti.i32,
+            X: ti.template(),
+            V: ti.template(),
+            Cf: ti.template(),
+            Ff: ti.template(),
             x: ti.types.ndarray(),
             v: ti.types.ndarray(),
             C: ti.types.ndarray(),
@@ -395,47 +403,22 @@ def _make_class(ti: Any) -> type:
         ):
             for p in range(n):
                 for i in ti.static(range(self.dim)):
-                    self.x[f, p][i] = x[p, i]
-                    self.v[f, p][i] = v[p, i]
+                    X[f, p][i] = x[p, i]
+                    V[f, p][i] = v[p, i]
                     for j in ti.static(range(self.dim)):
-                        self.C[f, p][i, j] = C[p, i, j]
-                        self.F[f, p][i, j] = F[p, i, j]
+                        Cf[f, p][i, j] = C[p, i, j]
+                        Ff[f, p][i, j] = F[p, i, j]
 
-        @ti.kernel
-        def read_state_grad(
-            self,
-            f: ti.i32,
-            n: ti.i32,
-            x: ti.types.ndarray(),
-            v: ti.types.ndarray(),
-            C: ti.types.ndarray(),
-            F: ti.types.ndarray(),
-        ):
-            for p in range(n):
-                for i in ti.static(range(self.dim)):
-                    x[p, i] = self.x.grad[f, p][i]
-                    v[p, i] = self.v.grad[f, p][i]
-                    for j in ti.static(range(self.dim)):
-                        C[p, i, j] = self.C.grad[f, p][i, j]
-                        F[p, i, j] = self.F.grad[f, p][i, j]
+        def _state_fields(self, grad: bool) -> tuple:
+            fields = (self.x, self.v, self.C, self.F)
+            return tuple(fld.grad for fld in fields) if grad else fields
 
-        @ti.kernel
-        def write_state_grad(
-            self,
-            f: ti.i32,
-            n: ti.i32,
-            x: ti.types.ndarray(),
-            v: ti.types.ndarray(),
-            C: ti.types.ndarray(),
-            F: ti.types.ndarray(),
-        ):
-            for p in range(n):
-                for i in ti.static(range(self.dim)):
-                    self.x.grad[f, p][i] = x[p, i]
-                    self.v.grad[f, p][i] = v[p, i]
-                    for j in ti.static(range(self.dim)):
-                        self.C.grad[f, p][i, j] = C[p, i, j]
-                        self.F.grad[f, p][i, j] = F[p, i, j]
+        def read_state(self, f: int, n: int, *out: np.ndarray, grad: bool = False) -> None:
+            """Copy frame f's (x, v, C, F), or their gradients, into numpy arrays."""
+            self._read(f, n, *self._state_fields(grad), *out)
+
+        def write_state(self, f: int, n: int, *state: np.ndarray, grad: bool = False) -> None:
+            self._write(f, n, *self._state_fields(grad), *state)
 
         @ti.kernel
         def material_update(

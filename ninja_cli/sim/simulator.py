@@ -134,7 +134,8 @@ class CuttingSim:
     def _write_frame0(self, state: tuple[np.ndarray, ...]) -> None:
         self.mpm.write_state(0, self.n, *state)
 
-    def _read_frame(self, f: int) -> tuple[np.ndarray, ...]:
+    def _read_frame(self, f: int, grad: bool = False) -> tuple[np.ndarray, ...]:
+        """Frame f's (x, v, C, F), or their gradients, as numpy arrays."""
         dim, dtype = self.config.dim, np.float64 if self.config.precision == "f64" else np.float32
         out = (
             np.zeros((self.n, dim), dtype),
@@ -142,7 +143,7 @@ class CuttingSim:
             np.zeros((self.n, dim, dim), dtype),
             np.zeros((self.n, dim, dim), dtype),
         )
-        self.mpm.read_state(f, self.n, *out)
+        self.mpm.read_state(f, self.n, *out, grad=grad)
         return out
 
     def rollout(self, poses: np.ndarray, snapshot_steps: tuple[int, ...] = ()) -> Rollout:
@@ -243,11 +244,11 @@ class CuttingSim:
             m.work.grad.from_numpy(work_grad.astype(m.work.grad.to_numpy().dtype))
             last = (a1 - a0) * n_sub
             if carry is not None:
-                m.write_state_grad(last, self.n, *carry)
+                m.write_state(last, self.n, *carry, grad=True)
             for s in reversed(range(a0, a1)):
                 for j in reversed(range(n_sub)):
                     m.substep_grad((s - a0) * n_sub + j, s * n_sub + j, s, self.n)
-            carry = self._read_frame_grad(0)
+            carry = self._read_frame(0, grad=True)
         grad = m.knife.grad.to_numpy()[: self.n_scenes, : sub.shape[1]].astype(np.float64)
         self.last_timing = {"forward_s": t1 - t0, "backward_s": time.perf_counter() - t1}
         return energy * self.energy_scale, grad
@@ -257,17 +258,6 @@ class CuttingSim:
         for s in range(a0, a1):
             for j in range(n_sub):
                 self.mpm.substep((s - a0) * n_sub + j, s * n_sub + j, s, self.n)
-
-    def _read_frame_grad(self, f: int) -> tuple[np.ndarray, ...]:
-        dim, dtype = self.config.dim, np.float64 if self.config.precision == "f64" else np.float32
-        out = (
-            np.zeros((self.n, dim), dtype),
-            np.zeros((self.n, dim), dtype),
-            np.zeros((self.n, dim, dim), dtype),
-            np.zeros((self.n, dim, dim), dtype),
-        )
-        self.mpm.read_state_grad(f, self.n, *out)
-        return out
 
     def energy_and_action_grad(
         self, starts: np.ndarray, actions: np.ndarray, weights: np.ndarray
