@@ -153,3 +153,21 @@ def test_console_script_subprocess(tmp_path: Path) -> None:
     )
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["ref"] == "cores@v1"
+
+
+def test_multi_value_energy_weight_is_expanded() -> None:
+    """`--energy-weight 0 0.05 0.15` reads as three values, as in the paper's ablation."""
+    from ninja_cli.cli import _expand_multi_value_options
+
+    argv = ["optimize-demos", "--energy-weight", "0", "0.05", "0.15", "--json"]
+    assert _expand_multi_value_options(argv) == [
+        "optimize-demos",
+        "--energy-weight",
+        "0",
+        "--energy-weight",
+        "0.05",
+        "--energy-weight",
+        "0.15",
+        "--json",
+    ]
+    assert _expand_multi_value_options(["gen-cores", "--seed", "3"]) == ["gen-cores", "--seed", "3"]

@@ -194,3 +194,17 @@ def test_bad_inputs(cli, tmp_path: Path) -> None:
     one_line_error(cli("optimize-demos", "--cores", "cores@v5", "--data-dir", data), "no such version")
     one_line_error(cli("optimize-demos", "--workers", "0", "--data-dir", data), "--workers")
     one_line_error(cli("optimize-demos", "--lr", "-1", "--data-dir", data), "lr")
+
+
+def test_energy_weight_ablation_writes_one_version_per_weight(two_core_store: Store) -> None:
+    """Two weights in one call: two demos versions, each recording its weight."""
+    traj = dataclasses.replace(TRAJ, iters=1)
+    summaries = optimize_demos.run(
+        two_core_store, "cores@latest", traj, SIM, optimize_demos.RunSettings(batch=2), [0.0, 0.6]
+    )
+    assert [s.ref for s in summaries] == ["demos@v1", "demos@v2"]
+    assert [s.energy_weight for s in summaries] == [0.0, 0.6]
+    for s in summaries:
+        ds = two_core_store.open(s.ref)
+        assert ds.attrs["params"]["traj"]["energy_weight"] == s.energy_weight
+        assert ds.attrs["parents"][0]["kind"] == "cores"

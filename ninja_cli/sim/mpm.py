@@ -440,22 +440,24 @@ def _make_class(ti: Any) -> type:
                     F_out[p, i, j] = F_new[i, j]
                     stress_out[p, i, j] = stress[i, j]
 
-        def clear_grads(self) -> None:
-            """Zero every gradient field (once per chunk: frames make per-substep clears unneeded)."""
-            for field in (
-                self.x,
-                self.v,
-                self.C,
-                self.F,
-                self.F_tmp,
-                self.U,
-                self.sig,
-                self.V,
-                self.grid_mv,
-                self.grid_m,
-                self.grid_v,
-            ):
-                field.grad.fill(0)
+        @ti.kernel
+        def clear_grads(self, frames: ti.i32, n: ti.i32):
+            """Zero the gradients of the first `frames` frames in one launch (once per chunk:
+            with a frame axis nothing needs clearing between substeps)."""
+            for f, p in ti.ndrange(frames, n):
+                self.x.grad[f, p] = ti.Vector.zero(self.real, self.dim)
+                self.v.grad[f, p] = ti.Vector.zero(self.real, self.dim)
+                self.C.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                self.F.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                self.F_tmp.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                self.U.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                self.sig.grad[f, p] = ti.Vector.zero(self.real, self.dim)
+                self.V.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+            for J in ti.grouped(self.grid_m):
+                if J[0] < frames:
+                    self.grid_mv.grad[J] = ti.Vector.zero(self.real, self.dim)
+                    self.grid_m.grad[J] = 0.0
+                    self.grid_v.grad[J] = ti.Vector.zero(self.real, self.dim)
 
         def substep(self, f: int, g: int, s: int, n: int) -> None:
             """Advance frame f by one substep (global substep g, inside action step s)."""

@@ -240,7 +240,7 @@ class CuttingSim:
             if carry is not None:  # the last chunk's frames are still there from the forward pass
                 self._write_frame0(start)
                 self._run_chunk(a0, a1)  # recompute, storing every frame of the chunk
-            m.clear_grads()
+            m.clear_grads((a1 - a0) * n_sub + 1, self.n)
             m.work.grad.from_numpy(work_grad.astype(m.work.grad.to_numpy().dtype))
             last = (a1 - a0) * n_sub
             if carry is not None:
