@@ -54,6 +54,7 @@ def test_rollout_bad_inputs(cli, tiny_store: Store, tmp_path: Path) -> None:
     one_line_error(cli("sim", "rollout", "--data-dir", d, "--dim", "4"), "--dim")
     one_line_error(cli("sim", "rollout", "--data-dir", d, "--out", tmp_path / "x.jpg"), ".png or .gif")
     one_line_error(cli("sim", "rollout", "--core", "cores@v7", "--data-dir", d), "no such version")
+    one_line_error(cli("sim", "rollout", "--data-dir", d, "--arch", "tpu"), "--arch")
 
 
 def test_grad_check_passes_and_compiles_without_autodiff_warnings(tmp_path: Path) -> None:

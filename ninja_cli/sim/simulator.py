@@ -233,6 +233,7 @@ class CuttingSim:
         self._check_bounds(state[0])
         energy = m.work.to_numpy()[: self.n_scenes, :n_steps].copy()
         t1 = time.perf_counter()
+        real = np.float64 if c.precision == "f64" else np.float32
         work_grad = np.zeros((c.batch, c.max_actions))
         work_grad[: self.n_scenes, :n_steps] = weights * self.energy_scale
         carry = None
@@ -241,7 +242,7 @@ class CuttingSim:
                 self._write_frame0(start)
                 self._run_chunk(a0, a1)  # recompute, storing every frame of the chunk
             m.clear_grads((a1 - a0) * n_sub + 1, self.n)
-            m.work.grad.from_numpy(work_grad.astype(m.work.grad.to_numpy().dtype))
+            m.work.grad.from_numpy(work_grad.astype(real))
             last = (a1 - a0) * n_sub
             if carry is not None:
                 m.write_state(last, self.n, *carry, grad=True)
