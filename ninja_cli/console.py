@@ -57,7 +57,7 @@ def emit_json(obj: Any) -> None:
 
 @contextlib.contextmanager
 def progress_bars() -> Iterator[Callable[[str, int, int], None]]:
-    """Yield `on_step(label, done, total)`; one bar per label, on stderr, gone when done."""
+    """Yield `on_step(label, done, total, info="")`; one bar per label, on stderr, gone when done."""
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -68,9 +68,10 @@ def progress_bars() -> Iterator[Callable[[str, int, int], None]]:
     ) as progress:
         tasks: dict[str, Any] = {}
 
-        def on_step(label: str, done: int, total: int) -> None:
+        def on_step(label: str, done: int, total: int, info: str = "") -> None:
             if label not in tasks:
                 tasks[label] = progress.add_task(label, total=total)
-            progress.update(tasks[label], completed=done, total=total)
+            description = f"{label} {info}" if info else label
+            progress.update(tasks[label], completed=done, total=total, description=description)
 
         yield on_step

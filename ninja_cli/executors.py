@@ -25,6 +25,13 @@ def _threads_per_worker(workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, workers))
 
 
+class _Direct:
+    """Stands in for a queue when the job runs in this process."""
+
+    def __init__(self, on_progress: Callable[[Any], None]) -> None:
+        self.put = on_progress
+
+
 def run_jobs(
     fn: Callable[..., Any],
     jobs: list[dict[str, Any]],
@@ -32,22 +39,35 @@ def run_jobs(
     executor: Executor = Executor.local,
     workers: int = 1,
     ray_address: str | None = None,
+    on_progress: Callable[[Any], None] | None = None,
+    threads: int = 0,
 ) -> Iterator[tuple[dict[str, Any], Any]]:
-    """Yield (job, fn(**job, threads=…)) as jobs finish, in completion order."""
+    """Yield (job, fn(**job, threads=…, progress=…)) as jobs finish, in completion order.
+
+    `fn` may call `progress.put(message)`; messages reach `on_progress` while jobs run (local
+    executors; Ray reports only finished jobs). `threads` fixes each job's CPU threads (0: share
+    the cores between workers); one thread makes results bit-for-bit repeatable.
+    """
     if not jobs:
         return
     if executor is Executor.ray:
-        yield from _run_ray(fn, jobs, workers, ray_address)
+        yield from _run_ray(fn, jobs, workers, ray_address, threads)
         return
-    threads = _threads_per_worker(workers)
+    threads = threads or _threads_per_worker(workers)
+    report = on_progress or (lambda _message: None)
     if workers <= 1 or len(jobs) == 1:
         for job in jobs:
-            yield job, fn(**job, threads=threads)
+            yield job, fn(**job, threads=threads, progress=_Direct(report))
         return
     ctx = mp.get_context("spawn")
-    with ctx.Pool(processes=min(workers, len(jobs))) as pool:
-        pending = [(job, pool.apply_async(fn, kwds={**job, "threads": threads})) for job in jobs]
+    with ctx.Manager() as manager, ctx.Pool(processes=min(workers, len(jobs))) as pool:
+        queue = manager.Queue()
+        pending = [
+            (job, pool.apply_async(fn, kwds={**job, "threads": threads, "progress": queue})) for job in jobs
+        ]
         while pending:
+            while not queue.empty():
+                report(queue.get())
             for item in list(pending):
                 job, handle = item
                 if handle.ready():
@@ -58,7 +78,7 @@ def run_jobs(
 
 
 def _run_ray(
-    fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None
+    fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None, threads: int
 ) -> Iterator:
     try:
         import ray
@@ -77,8 +97,8 @@ def _run_ray(
             ) from None
     try:
         remote = ray.remote(num_cpus=1)(fn)
-        threads = 1 if address else _threads_per_worker(workers)
-        refs = {remote.remote(**job, threads=threads): job for job in jobs}
+        threads = threads or (1 if address else _threads_per_worker(workers))
+        refs = {remote.remote(**job, threads=threads, progress=None): job for job in jobs}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:

@@ -255,15 +255,21 @@ def run_job(
     scene: SceneConfig,
     threads: int = 0,
     max_retries: int = 2,
-    on_iter: Callable[[int, np.ndarray], None] | None = None,
+    progress: Any = None,
 ) -> list[DemoResult]:
     """A worker's unit: optimize a batch of demos; demos that diverge are retried alone with
     half the learning rate, up to `max_retries` times, and returned with `failed` set if they
-    never converge. The simulator is built once per process and reused for later jobs."""
+    never converge. The simulator is built once per process and reused for later jobs.
+    `progress.put` (if given) receives (core indices, iteration, iterations, mean loss)."""
     key = dataclasses.replace(sim_config, threads=threads)
-    if key not in _SIMS:
+    if key not in _SIMS or not _SIMS[key].alive:
         _SIMS[key] = CuttingSim(key, requires_grad=True)
     sim = _SIMS[key]
+
+    def on_iter(it: int, totals: np.ndarray) -> None:
+        if progress is not None:  # (core indices, iterations done, of, mean total loss)
+            progress.put((tuple(core_indices), it + 1, cfg.iters, float(np.nanmean(totals))))
+
     results = optimize_batch(sim, contours, core_indices, cfg, scene, on_iter=on_iter)
     for attempt in range(1, max_retries + 1):
         redo = [i for i, r in enumerate(results) if not is_finite_result(r)]

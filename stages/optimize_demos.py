@@ -25,7 +25,7 @@ from ninja_cli.store import Store, writer
 from ninja_cli.store.runs import RunDir
 from ninja_cli.trajopt import TrajOptConfig, run_job
 
-Progress = Callable[[str, int, int], None]
+Progress = Callable[..., None]  # (label, done, total, info="")
 
 
 def optimize_preset(preset: Preset) -> tuple[TrajOptConfig, SimConfig, int]:
@@ -45,6 +45,7 @@ class RunSettings:
     ray_address: str | None = None
     max_failures: int = 0
     batch: int = 4
+    threads: int = 0  # CPU threads per worker; 0 shares the cores, 1 is bit-for-bit repeatable
 
 
 @dataclass
@@ -116,8 +117,20 @@ def run_one(
     if on_step:
         on_step(label, resumed, len(train))
     finished = resumed
+
+    def batch_progress(message: tuple) -> None:
+        cores_in_batch, it, iters, loss = message
+        if on_step:
+            on_step(f"  cores {cores_in_batch[0]}–{cores_in_batch[-1]}", it, iters, f"loss {loss:.4g}")
+
     for job, results in run_jobs(
-        run_job, jobs, executor=settings.executor, workers=settings.workers, ray_address=settings.ray_address
+        run_job,
+        jobs,
+        executor=settings.executor,
+        workers=settings.workers,
+        ray_address=settings.ray_address,
+        on_progress=batch_progress,
+        threads=settings.threads,
     ):
         for result in results:
             arrays, meta = result_to_part(result)

@@ -15,9 +15,9 @@ from ninja_cli.store import Store
 def test_help_lists_only_working_commands(cli) -> None:
     result = cli("--help")
     assert result.exit_code == 0
-    for command in ("gen-cores", "import-cores", "data"):
+    for command in ("gen-cores", "import-cores", "data", "sim", "optimize-demos"):
         assert command in result.stdout
-    for planned in ("optimize-demos", "train-policy", "evaluate", "deploy", "pipeline"):
+    for planned in ("augment-tolerance", "train-policy", "evaluate", "deploy", "pipeline"):
         assert planned not in result.stdout
 
 

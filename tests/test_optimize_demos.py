@@ -117,13 +117,18 @@ def _demos_arrays(store: Store, ref: str) -> dict[str, np.ndarray]:
 
 
 def test_executors_agree(two_core_store: Store, tmp_path: Path) -> None:
-    """In-process, two spawned workers and a local Ray cluster give the same demos."""
+    """In-process, two spawned workers and a local Ray cluster give the same demos.
+
+    One thread per worker makes each run deterministic, so they agree bit for bit (with more
+    threads, parallel atomic adds reorder f32 sums, and Adam's sign-like steps can turn that
+    round-off into visible differences in components whose gradient is ~0).
+    """
     traj = dataclasses.replace(TRAJ, iters=2)
     refs = {}
     for name, settings in {
-        "inline": optimize_demos.RunSettings(batch=1, workers=1),
-        "spawn": optimize_demos.RunSettings(batch=1, workers=2),
-        "ray": optimize_demos.RunSettings(executor=Executor.ray, batch=1, workers=2),
+        "inline": optimize_demos.RunSettings(batch=1, workers=1, threads=1),
+        "spawn": optimize_demos.RunSettings(batch=1, workers=2, threads=1),
+        "ray": optimize_demos.RunSettings(executor=Executor.ray, batch=1, workers=2, threads=1),
     }.items():
         [summary] = optimize_demos.run(two_core_store, "cores@latest", traj, SIM, settings, [])
         refs[name] = summary.ref
@@ -131,7 +136,7 @@ def test_executors_agree(two_core_store: Store, tmp_path: Path) -> None:
     for name in ("spawn", "ray"):
         other = _demos_arrays(two_core_store, refs[name])
         for key in base:
-            assert np.allclose(base[key], other[key], rtol=1e-4, atol=1e-5), (name, key)
+            assert np.array_equal(base[key], other[key]), (name, key, np.abs(base[key] - other[key]).max())
 
 
 def _cli(data: Path, *extra: str) -> list[str]:
@@ -144,6 +149,8 @@ def _cli(data: Path, *extra: str) -> list[str]:
         "--iters",
         "2",
         "--batch",
+        "1",
+        "--threads",
         "1",
         "--data-dir",
         str(data),
@@ -181,7 +188,7 @@ def test_kill_and_resume_matches_an_uninterrupted_run(tmp_path: Path) -> None:
     a = _demos_arrays(stores["killed"], "demos@v1")
     b = _demos_arrays(stores["clean"], "demos@v1")
     for key in a:
-        assert np.allclose(a[key], b[key], rtol=1e-4, atol=1e-5), key
+        assert np.array_equal(a[key], b[key]), key  # one thread: bit for bit
     assert not list(runs.glob("*"))  # the run area is gone once committed
 
 

@@ -62,8 +62,13 @@ class CuttingSim:
         """Energy units per unit of simulated work."""
         return ENERGY_UNIT / (self.config.stiffness_scale * self.depth)
 
+    @property
+    def alive(self) -> bool:
+        """False once Taichi was re-initialised for a simulator with other settings."""
+        return self.mpm.generation == runtime.generation()
+
     def _check_alive(self) -> None:
-        if self.mpm.generation != runtime.generation():
+        if not self.alive:
             raise NinjaError("this simulator was invalidated by building another one with different settings")
 
     def load(
