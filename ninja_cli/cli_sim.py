@@ -11,7 +11,7 @@ import typer
 from rich.table import Table
 
 from ninja_cli.config import Preset
-from ninja_cli.console import emit_json, err, out, user_errors
+from ninja_cli.console import emit_json, err, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError, NinjaError, RefError
 from ninja_cli.options import DataDir, JsonOut, open_store
 
@@ -95,13 +95,15 @@ def rollout(
         err.print(
             f"simulating {len(actions)} actions × {config.substeps_per_action} substeps ({config.dim}D)…"
         )
-        summary = sim_run.rollout(
-            config,
-            contour,
-            start,
-            actions,
-            n_frames=5 if out_file is None or out_file.suffix == ".png" else 31,
-        )
+        with progress_bars() as bars:
+            summary = sim_run.rollout(
+                config,
+                contour,
+                start,
+                actions,
+                n_frames=5 if out_file is None or out_file.suffix == ".png" else 31,
+                on_step=lambda done, total: bars("simulating", done, total),
+            )
         if out_file is not None:
             try:
                 if out_file.suffix.lower() == ".gif":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,7 @@ def rollout(
     start: np.ndarray,
     actions: np.ndarray,
     n_frames: int = 5,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> RolloutSummary:
     """Simulate one cut and measure it; keeps `n_frames` evenly spaced snapshots for pictures."""
     config = dataclasses.replace(config, batch=1, max_actions=max(config.max_actions, len(actions)))
@@ -47,7 +49,7 @@ def rollout(
     poses = np.asarray(kinematics.poses_from_actions(start, actions))
     steps = tuple(sorted({round(float(s)) for s in np.linspace(0, len(actions), n_frames)}))
     t0 = time.perf_counter()
-    result = sim.rollout(poses[None], snapshot_steps=steps)
+    result = sim.rollout(poses[None], snapshot_steps=steps, on_step=on_step)
     seconds = time.perf_counter() - t0
     energy = result.energy[0].astype(np.float64)
     scene = config.scene

@@ -151,8 +151,16 @@ class CuttingSim:
         self.mpm.read_state(f, self.n, *out, grad=grad)
         return out
 
-    def rollout(self, poses: np.ndarray, snapshot_steps: tuple[int, ...] = ()) -> Rollout:
-        """Run the knife through action-step poses (B, T + 1, 3); no gradients."""
+    def rollout(
+        self,
+        poses: np.ndarray,
+        snapshot_steps: tuple[int, ...] = (),
+        on_step: Callable[[int, int], None] | None = None,
+    ) -> Rollout:
+        """Run the knife through action-step poses (B, T + 1, 3); no gradients.
+
+        `on_step(done, total)` is called after every action step.
+        """
         self._check_alive()
         n_steps = poses.shape[1] - 1
         self._set_knife(self._substep_poses(poses))
@@ -172,6 +180,8 @@ class CuttingSim:
                 f = 0
             if s + 1 in snapshot_steps:
                 snapshots[s + 1] = self._split(self._read_frame(f)[0])
+            if on_step:
+                on_step(s + 1, n_steps)
         final_x = self._read_frame(f)[0]
         self._check_bounds(final_x)
         final = self._split(final_x)
