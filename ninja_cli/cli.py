@@ -245,9 +245,7 @@ def optimize_demos(
     if json_out:
         emit_json(summaries if len(summaries) > 1 else summaries[0])
         return
-    table = Table(
-        "version", "η_e", "demos", "cut mass ratio", "initial", "collisions", "total energy", "max energy"
-    )
+    table = Table("version", "η_e", "demos", "cut", "initial cut", "collisions", "energy", "max/step")
     for s in summaries:
         table.add_row(
             s.ref,
