@@ -44,9 +44,6 @@ class KnifePose:
     y: float
     blade_rad: float = 0.0
 
-    def as_array(self) -> np.ndarray:
-        return np.array([self.x, self.y, self.blade_rad])
-
 
 def advance(
     start: KnifePose, *, blade_rad: float = 0.0, travel_rad: float, step_length: float = STEP_LENGTH

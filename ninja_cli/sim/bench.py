@@ -29,7 +29,6 @@ from ninja_cli.sim.config import SimConfig, sim_preset
 from ninja_cli.sim.simulator import CuttingSim
 from ninja_cli.sim.trajectories import straight
 
-MPM99_PARTICLES = 9000
 MPM99_DX = 1.0 / 128
 
 

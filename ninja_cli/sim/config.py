@@ -120,10 +120,6 @@ class SimConfig:
         return self.scene.step_length / self.knife_speed / self.substeps_per_action
 
     @property
-    def mach(self) -> float:
-        return self.knife_speed / self.effective_material.wave_speed
-
-    @property
     def grid_lower(self) -> tuple[float, ...]:
         (x0, y0), z = self.scene.meat_lower, self.scene.meat_z[0]
         lower = (x0 - self.margin, y0 - 3 * self.dx, z - self.margin)

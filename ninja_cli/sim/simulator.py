@@ -105,17 +105,6 @@ class CuttingSim:
         self.mpm.core_sdf.from_numpy(sdf)
         self.mpm.core_normal.from_numpy(normal)
 
-    def set_initial_state(
-        self, x: np.ndarray | None = None, v: np.ndarray | None = None, F: np.ndarray | None = None
-    ) -> None:
-        """Override the loaded scenes' starting positions, velocities or deformation gradients."""
-        x0, v0, C0, F0 = self._initial_state
-        dtype = x0.dtype
-        self._initial_state = tuple(
-            old if new is None else np.asarray(new, dtype).reshape(old.shape)
-            for old, new in ((x0, x), (v0, v), (C0, None), (F0, F))
-        )
-
     def _set_knife(self, substep_poses: np.ndarray) -> None:
         """substep_poses: (B_active, S, 3); padded with the last pose to the field's capacity."""
         cap = self.mpm.n_substeps_cap
