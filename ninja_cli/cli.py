@@ -207,12 +207,6 @@ def optimize_demos(
         bool, typer.Option("--resume/--no-resume", help="Reuse demos an interrupted identical run finished.")
     ] = True,
     max_failures: Annotated[int, typer.Option(help="Commit even if up to this many demos fail.")] = 0,
-    threads: Annotated[
-        int,
-        typer.Option(
-            help="CPU threads per worker (0: share the cores); 1 makes runs bit-for-bit repeatable."
-        ),
-    ] = 0,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -230,13 +224,9 @@ def optimize_demos(
         if dim == 3:
             sim = dataclasses.replace(sim_preset(preset, 3), max_actions=traj.n_actions)
         traj = _replace(traj, iters=iters, lr=lr, collision_weight=collision_weight)
-        if workers < 1 or (batch is not None and batch < 1) or max_failures < 0 or threads < 0:
-            raise ConfigError(
-                "--workers and --batch must be at least 1, --max-failures and --threads at least 0"
-            )
-        settings = stage.RunSettings(
-            executor, workers, ray_address, max_failures, batch or default_batch, threads
-        )
+        if workers < 1 or (batch is not None and batch < 1) or max_failures < 0:
+            raise ConfigError("--workers and --batch must be at least 1, --max-failures at least 0")
+        settings = stage.RunSettings(executor, workers, ray_address, max_failures, batch or default_batch)
         store = open_store(data_dir)
         if not resume:
             stage.discard_runs(store)

@@ -8,7 +8,6 @@ Taichi is initialised inside each worker (spawned, never forked, so no runtime i
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 from collections.abc import Callable, Iterator
 from enum import Enum
 from typing import Any
@@ -19,10 +18,6 @@ from ninja_cli.errors import NinjaError
 class Executor(str, Enum):
     local = "local"
     ray = "ray"
-
-
-def _threads_per_worker(workers: int) -> int:
-    return max(1, (os.cpu_count() or 1) // max(1, workers))
 
 
 class _Direct:
@@ -40,31 +35,26 @@ def run_jobs(
     workers: int = 1,
     ray_address: str | None = None,
     on_progress: Callable[[Any], None] | None = None,
-    threads: int = 0,
 ) -> Iterator[tuple[dict[str, Any], Any]]:
-    """Yield (job, fn(**job, threads=…, progress=…)) as jobs finish, in completion order.
+    """Yield (job, fn(**job, progress=…)) as jobs finish, in completion order.
 
     `fn` may call `progress.put(message)`; messages reach `on_progress` while jobs run (local
-    executors; Ray reports only finished jobs). `threads` fixes each job's CPU threads (0: share
-    the cores between workers); one thread makes results bit-for-bit repeatable.
+    executors; Ray reports only finished jobs).
     """
     if not jobs:
         return
     if executor is Executor.ray:
-        yield from _run_ray(fn, jobs, workers, ray_address, threads)
+        yield from _run_ray(fn, jobs, workers, ray_address)
         return
-    threads = threads or _threads_per_worker(workers)
     report = on_progress or (lambda _message: None)
     if workers <= 1 or len(jobs) == 1:
         for job in jobs:
-            yield job, fn(**job, threads=threads, progress=_Direct(report))
+            yield job, fn(**job, progress=_Direct(report))
         return
     ctx = mp.get_context("spawn")
     with ctx.Manager() as manager, ctx.Pool(processes=min(workers, len(jobs))) as pool:
         queue = manager.Queue()
-        pending = [
-            (job, pool.apply_async(fn, kwds={**job, "threads": threads, "progress": queue})) for job in jobs
-        ]
+        pending = [(job, pool.apply_async(fn, kwds={**job, "progress": queue})) for job in jobs]
         while pending:
             while not queue.empty():
                 report(queue.get())
@@ -78,7 +68,7 @@ def run_jobs(
 
 
 def _run_ray(
-    fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None, threads: int
+    fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None
 ) -> Iterator:
     try:
         import ray
@@ -97,8 +87,7 @@ def _run_ray(
             ) from None
     try:
         remote = ray.remote(num_cpus=1)(fn)
-        threads = threads or (1 if address else _threads_per_worker(workers))
-        refs = {remote.remote(**job, threads=threads, progress=None): job for job in jobs}
+        refs = {remote.remote(**job, progress=None): job for job in jobs}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:

@@ -17,7 +17,6 @@ so each demo's result is the same whatever batch it ran in (to float round-off).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -253,7 +252,6 @@ def run_job(
     sim_config: SimConfig,
     cfg: TrajOptConfig,
     scene: SceneConfig,
-    threads: int = 0,
     max_retries: int = 2,
     progress: Any = None,
 ) -> list[DemoResult]:
@@ -261,10 +259,9 @@ def run_job(
     half the learning rate, up to `max_retries` times, and returned with `failed` set if they
     never converge. The simulator is built once per process and reused for later jobs.
     `progress.put` (if given) receives (core indices, iteration, iterations, mean loss)."""
-    key = dataclasses.replace(sim_config, threads=threads)
-    if key not in _SIMS or not _SIMS[key].alive:
-        _SIMS[key] = CuttingSim(key, requires_grad=True)
-    sim = _SIMS[key]
+    if sim_config not in _SIMS or not _SIMS[sim_config].alive:
+        _SIMS[sim_config] = CuttingSim(sim_config, requires_grad=True)
+    sim = _SIMS[sim_config]
 
     def on_iter(it: int, totals: np.ndarray) -> None:
         if progress is not None:  # (core indices, iterations done, of, mean total loss)

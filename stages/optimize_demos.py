@@ -45,7 +45,6 @@ class RunSettings:
     ray_address: str | None = None
     max_failures: int = 0
     batch: int = 4
-    threads: int = 0  # CPU threads per worker; 0 shares the cores, 1 is bit-for-bit repeatable
 
 
 @dataclass
@@ -130,7 +129,6 @@ def run_one(
         workers=settings.workers,
         ray_address=settings.ray_address,
         on_progress=batch_progress,
-        threads=settings.threads,
     ):
         for result in results:
             arrays, meta = result_to_part(result)

@@ -57,8 +57,8 @@ def test_a_demo_does_not_depend_on_its_batch() -> None:
     sim = CuttingSim(dataclasses.replace(SIM, batch=2), requires_grad=True)
     together = trajopt.optimize_batch(sim, contours, [0, 1], cfg, SCENE)
     alone = trajopt.optimize_batch(sim, contours[1:], [1], cfg, SCENE)
-    assert np.allclose(together[1].actions, alone[0].actions, atol=1e-5)  # f32 round-off, through Adam
-    assert np.allclose(together[1].history, alone[0].history, rtol=1e-4)
+    assert np.array_equal(together[1].actions, alone[0].actions)
+    assert np.array_equal(together[1].history, alone[0].history)
 
 
 def test_divergence_is_retried_at_half_the_learning_rate(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -117,18 +117,14 @@ def _demos_arrays(store: Store, ref: str) -> dict[str, np.ndarray]:
 
 
 def test_executors_agree(two_core_store: Store, tmp_path: Path) -> None:
-    """In-process, two spawned workers and a local Ray cluster give the same demos.
-
-    One thread per worker makes each run deterministic, so they agree bit for bit (with more
-    threads, parallel atomic adds reorder f32 sums, and Adam's sign-like steps can turn that
-    round-off into visible differences in components whose gradient is ~0).
-    """
+    """In-process, two spawned workers and a local Ray cluster give the same demos, bit for
+    bit: on a CPU every kernel loop is serial, so sums never change order."""
     traj = dataclasses.replace(TRAJ, iters=2)
     refs = {}
     for name, settings in {
-        "inline": optimize_demos.RunSettings(batch=1, workers=1, threads=1),
-        "spawn": optimize_demos.RunSettings(batch=1, workers=2, threads=1),
-        "ray": optimize_demos.RunSettings(executor=Executor.ray, batch=1, workers=2, threads=1),
+        "inline": optimize_demos.RunSettings(batch=1, workers=1),
+        "spawn": optimize_demos.RunSettings(batch=1, workers=2),
+        "ray": optimize_demos.RunSettings(executor=Executor.ray, batch=1, workers=2),
     }.items():
         [summary] = optimize_demos.run(two_core_store, "cores@latest", traj, SIM, settings, [])
         refs[name] = summary.ref
@@ -149,8 +145,6 @@ def _cli(data: Path, *extra: str) -> list[str]:
         "--iters",
         "2",
         "--batch",
-        "1",
-        "--threads",
         "1",
         "--data-dir",
         str(data),

@@ -175,25 +175,19 @@ def test_energy_unit_gives_the_originals_scale_on_the_straight_cut() -> None:
 
 
 def test_batched_scenes_are_independent(tiny_sim: CuttingSim) -> None:
-    """A scene's result does not depend on what else is in the batch."""
-    tiny_sim.load([CORE, None])
+    """A scene's result does not depend on what else is in the batch, to the bit (serial CPU
+    loops add a scene's particles in the same order whatever surrounds them)."""
+    tiny_sim.load([None, CORE])
     both = tiny_sim.rollout(np.stack([straight_poses(20)] * 2))
     tiny_sim.load([CORE])
     alone = tiny_sim.rollout(straight_poses(20)[None])
-    assert np.allclose(both.energy[0], alone.energy[0], rtol=1e-4, atol=1e-6)
+    assert np.array_equal(both.energy[1], alone.energy[0])
+    assert np.array_equal(both.positions[1], alone.positions[0])
 
 
-def test_same_inputs_same_outputs(tiny_sim: CuttingSim) -> None:
+def test_runs_are_bit_for_bit(tiny_sim: CuttingSim) -> None:
     tiny_sim.load([CORE, None])
     runs = [tiny_sim.rollout(np.stack([straight_poses(16)] * 2)) for _ in range(2)]
-    assert np.allclose(runs[0].energy, runs[1].energy, rtol=1e-4, atol=1e-7)
-    assert np.allclose(runs[0].positions[0], runs[1].positions[0], atol=1e-6)
-
-
-def test_one_thread_is_bit_for_bit() -> None:
-    sim = CuttingSim(dataclasses.replace(TINY, threads=1))
-    sim.load([CORE])
-    runs = [sim.rollout(straight_poses(12)[None]) for _ in range(2)]
     assert np.array_equal(runs[0].energy, runs[1].energy)
     assert np.array_equal(runs[0].positions[0], runs[1].positions[0])
 

@@ -81,7 +81,6 @@ class SimConfig:
     max_actions: int = 80  # horizon capacity
     chunk_actions: int = 1  # actions between gradient checkpoints
     seed: int = 0
-    threads: int = 0  # CPU threads for Taichi; 0 = all. One thread makes runs bit-for-bit repeatable
     material: MaterialConfig = field(default_factory=MaterialConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
     knife: KnifeGeometry = field(default_factory=KnifeGeometry)

@@ -32,7 +32,7 @@ N_PARAMS = 20
 
 def build(config: SimConfig, n_particles_capacity: int, requires_grad: bool) -> Any:
     """Initialise Taichi for `config` and return an `Mpm` with fields allocated."""
-    ti = runtime.ensure(config.arch, config.precision, config.threads)
+    ti = runtime.ensure(config.arch, config.precision)
     return _make_class(ti)(config, n_particles_capacity, requires_grad)
 
 
@@ -57,6 +57,11 @@ def _make_class(ti: Any) -> type:
             dim, real = config.dim, ti.f64 if config.precision == "f64" else ti.f32
             self.config, self.dim, self.real = config, dim, real
             self.requires_grad = requires_grad
+            # On a CPU every loop runs serially: Taichi's parallel loops pay ~0.1 ms of thread
+            # dispatch per launch and turn `+=` into compare-and-swap atomics, 10× slower than
+            # the plain adds a serial loop compiles to (docs/benchmarks.md). Cores are used by
+            # running several simulators (optimize-demos workers) instead. GPUs stay parallel.
+            self.serial = config.arch == "cpu"
             self.generation = runtime.generation()
             self.n_cap, self.batch = n_cap, config.batch
             self.frames = config.frames_per_chunk if requires_grad else 2
@@ -202,22 +207,17 @@ def _make_class(ti: Any) -> type:
 
         # ---- kernels: one substep ----------------------------------------------------------
         # Per-phase kernels: never launched forward (the fused kernel does that); their `.grad`
-        # adjoints, run in reverse order, are the backward pass.
-        @ti.kernel
-        def trial_F(self, f: ti.i32, n: ti.i32):
-            for p in range(n):
-                self.F_tmp[f, p] = (
-                    ti.Matrix.identity(self.real, self.dim) + self.prm[P_DT] * self.C[f, p]
-                ) @ self.F[f, p]
-
+        # adjoints, run in reverse order, and the hand-written `svd_grad` are the backward pass.
         @ti.kernel
         def svd_grad(self, f: ti.i32, n: ti.i32):
-            """dL/dF_tmp from dL/dU, dL/dσ, dL/dV (Townsend's formula, split for stability).
+            """dL/dF_tmp from dL/dU, dL/dσ, dL/dV (Townsend's formula, split for stability),
+            then through the trial step F_tmp = (I + dt·C)·F to dL/dC and dL/dF.
 
             The off-diagonal term F_ij(J_ij σ_j + σ_i K_ij)/(σ_j² − σ_i²) is written as
             ½(J+K)_ij/(σ_j − σ_i) + ½(J−K)_ij/(σ_j + σ_i): for a loss that sees only R = UVᵀ,
             J + K = 0 and the singular part vanishes instead of blowing up at F = I.
             """
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 U, V, s = self.U[f, p], self.V[f, p], self.sig[f, p]
                 gU, gV, gs = self.U.grad[f, p], self.V.grad[f, p], self.sig.grad[f, p]
@@ -233,7 +233,11 @@ def _make_class(ti: Any) -> type:
                         inner[i, j] = 0.5 * (Jm[i, j] + Km[i, j]) / safe + 0.5 * (Jm[i, j] - Km[i, j]) / (
                             s[j] + s[i]
                         )
-                self.F_tmp.grad[f, p] += U @ inner @ V.transpose()
+                g_tmp = self.F_tmp.grad[f, p] + U @ inner @ V.transpose()
+                eye = ti.Matrix.identity(self.real, self.dim)
+                dt = self.prm[P_DT]
+                self.F.grad[f, p] += (eye + dt * self.C[f, p]).transpose() @ g_tmp
+                self.C.grad[f, p] += dt * g_tmp @ self.F[f, p].transpose()
 
         # Loop bodies are funcs so the differentiable kernels (one phase each) and the fused
         # forward-only kernel run the same physics.
@@ -256,47 +260,52 @@ def _make_class(ti: Any) -> type:
 
         @ti.func
         def grid_node(self, f, g, s, J):
-            dt = self.prm[P_DT]
-            b = J[0]
-            node = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
+            """Grid velocity update of node J = (scene, i, j[, k]); empty nodes (about half the
+            bounded grid) skip the collider work. The `if` holds no reassigned local, so its
+            adjoint is exact (machine-notes, trap 1)."""
             m = self.grid_m[f, J]
-            active = m > self.prm[P_MASS_EPS]
-            pos = self.lower + ti.cast(node, self.real) / self.inv_dx
-            gravity = ti.Vector.unit(self.dim, 1, self.real) * (self.prm[P_GRAVITY] * dt)
-            v0 = self.grid_mv[f, J] / ti.max(m, self.prm[P_MASS_EPS]) + gravity
-            zero = ti.Vector.zero(self.real, self.dim)
-            up = ti.Vector.unit(self.dim, 1, self.real)
-            left = -ti.Vector.unit(self.dim, 0, self.real)
-            board_sdf = pos[1] - self.prm[P_BOARD_Y]
-            v1 = collide(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0)
-            support_sdf = self.prm[P_SUPPORT_X] - pos[0]
-            v2 = collide(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0)
-            v3 = collide(v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0)
-            # knife: rigid motion from pose g to pose g + 1 over this substep
-            k0, k1 = self.knife[b, g], self.knife[b, g + 1]
-            c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
-            c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
-            rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
-            q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
-            moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
-            vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
-            sdf_k, n_local = self.knife_sdf(q)
-            n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
-            vk = self.lift(vk2)
-            v4 = collide(v3, self.lift(n2), self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
-            self.work[b, s] += ti.select(active, m * (v4 - v3).dot(vk), 0.0)  # impulse · knife velocity
-            v5 = ti.Vector(
-                [
-                    ti.select(
-                        (node[d] < 2 and v4[d] < 0.0)
-                        or (node[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
-                        0.0,
-                        v4[d],
-                    )
-                    for d in ti.static(range(self.dim))
-                ]
-            )
-            self.grid_v[f, J] = ti.select(active, v5, zero)
+            if m > self.prm[P_MASS_EPS]:
+                dt = self.prm[P_DT]
+                b = J[0]
+                node = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
+                pos = self.lower + ti.cast(node, self.real) / self.inv_dx
+                gravity = ti.Vector.unit(self.dim, 1, self.real) * (self.prm[P_GRAVITY] * dt)
+                v0 = self.grid_mv[f, J] / m + gravity
+                zero = ti.Vector.zero(self.real, self.dim)
+                up = ti.Vector.unit(self.dim, 1, self.real)
+                left = -ti.Vector.unit(self.dim, 0, self.real)
+                board_sdf = pos[1] - self.prm[P_BOARD_Y]
+                v1 = collide(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0)
+                support_sdf = self.prm[P_SUPPORT_X] - pos[0]
+                v2 = collide(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0)
+                v3 = collide(v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0)
+                # knife: rigid motion from pose g to pose g + 1 over this substep
+                k0, k1 = self.knife[b, g], self.knife[b, g + 1]
+                c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
+                c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
+                rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
+                q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
+                moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
+                vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
+                sdf_k, n_local = self.knife_sdf(q)
+                n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
+                vk = self.lift(vk2)
+                v4 = collide(v3, self.lift(n2), self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
+                self.work[b, s] += m * (v4 - v3).dot(vk)  # impulse · knife velocity
+                v5 = ti.Vector(
+                    [
+                        ti.select(
+                            (node[d] < 2 and v4[d] < 0.0)
+                            or (node[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
+                            0.0,
+                            v4[d],
+                        )
+                        for d in ti.static(range(self.dim))
+                    ]
+                )
+                self.grid_v[f, J] = v5
+            else:
+                self.grid_v[f, J] = ti.Vector.zero(self.real, self.dim)
 
         @ti.func
         def g2p_particle(self, f, p):
@@ -319,46 +328,54 @@ def _make_class(ti: Any) -> type:
 
         @ti.kernel
         def p2g(self, f: ti.i32, n: ti.i32):
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.p2g_particle(f, p, self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p])
 
         @ti.kernel
         def grid_update(self, f: ti.i32, g: ti.i32, s: ti.i32):
-            for J in ti.grouped(self.core_sdf):
+            ti.loop_config(serialize=self.serial)
+            for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
                 self.grid_node(f, g, s, J)
 
         @ti.kernel
         def g2p(self, f: ti.i32, n: ti.i32):
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.g2p_particle(f, p)
 
         @ti.kernel
-        def substep_fused(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32):
-            """A whole substep in one launch (launches cost ~0.1 ms each on a CPU, as much as a
-            small scene's physics). With gradients enabled it also stores the intermediates
-            that the per-phase `.grad` kernels read, so forward and recompute both use it."""
-            for J in ti.grouped(self.core_sdf):
+        def substep_fused(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32, store: ti.template()):
+            """A whole substep in one launch. With `store` it also keeps the intermediates that
+            the per-phase `.grad` kernels read (the recompute pass); without, it only advances
+            the state (rollouts, and the gradient's forward pass up to its last chunk)."""
+            ti.loop_config(serialize=self.serial)
+            for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
                 self.grid_m[f, J] = 0.0
                 self.grid_mv[f, J] = ti.Vector.zero(self.real, self.dim)
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 eye = ti.Matrix.identity(self.real, self.dim)
                 F_tmp = (eye + self.prm[P_DT] * self.C[f, p]) @ self.F[f, p]
                 U, S, V = ti.svd(F_tmp, self.real)
                 sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
-                if ti.static(self.requires_grad):
+                if ti.static(store):
                     self.F_tmp[f, p] = F_tmp
                     self.U[f, p] = U
                     self.sig[f, p] = sig
                     self.V[f, p] = V
                 self.p2g_particle(f, p, F_tmp, U, sig, V)
-            for J in ti.grouped(self.core_sdf):
+            ti.loop_config(serialize=self.serial)
+            for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
                 self.grid_node(f, g, s, J)
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.g2p_particle(f, p)
 
         # ---- state transfer ----------------------------------------------------------------
         @ti.kernel
         def copy_frame(self, src: ti.i32, dst: ti.i32, n: ti.i32):
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.x[dst, p] = self.x[src, p]
                 self.v[dst, p] = self.v[src, p]
@@ -379,6 +396,7 @@ def _make_class(ti: Any) -> type:
             C: ti.types.ndarray(),
             F: ti.types.ndarray(),
         ):
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 for i in ti.static(range(self.dim)):
                     x[p, i] = X[f, p][i]
@@ -401,6 +419,7 @@ def _make_class(ti: Any) -> type:
             C: ti.types.ndarray(),
             F: ti.types.ndarray(),
         ):
+            ti.loop_config(serialize=self.serial)
             for p in range(n):
                 for i in ti.static(range(self.dim)):
                     X[f, p][i] = x[p, i]
@@ -429,6 +448,7 @@ def _make_class(ti: Any) -> type:
             stress_out: ti.types.ndarray(),
         ):
             """The constitutive update alone (SVD, return mapping, stress) on k given F_tmp."""
+            ti.loop_config(serialize=self.serial)
             for p in range(k):
                 F_tmp = ti.Matrix(
                     [[F_in[p, i, j] for j in ti.static(range(self.dim))] for i in ti.static(range(self.dim))]
@@ -444,6 +464,7 @@ def _make_class(ti: Any) -> type:
         def clear_grads(self, frames: ti.i32, n: ti.i32):
             """Zero the gradients of the first `frames` frames in one launch (once per chunk:
             with a frame axis nothing needs clearing between substeps)."""
+            ti.loop_config(serialize=self.serial)
             for f, p in ti.ndrange(frames, n):
                 self.x.grad[f, p] = ti.Vector.zero(self.real, self.dim)
                 self.v.grad[f, p] = ti.Vector.zero(self.real, self.dim)
@@ -453,15 +474,16 @@ def _make_class(ti: Any) -> type:
                 self.U.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
                 self.sig.grad[f, p] = ti.Vector.zero(self.real, self.dim)
                 self.V.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-            for J in ti.grouped(self.grid_m):
-                if J[0] < frames:
-                    self.grid_mv.grad[J] = ti.Vector.zero(self.real, self.dim)
-                    self.grid_m.grad[J] = 0.0
-                    self.grid_v.grad[J] = ti.Vector.zero(self.real, self.dim)
+            ti.loop_config(serialize=self.serial)
+            for J in ti.grouped(ti.ndrange(frames, self.batch, *self.grid_shape)):
+                self.grid_mv.grad[J] = ti.Vector.zero(self.real, self.dim)
+                self.grid_m.grad[J] = 0.0
+                self.grid_v.grad[J] = ti.Vector.zero(self.real, self.dim)
 
-        def substep(self, f: int, g: int, s: int, n: int) -> None:
-            """Advance frame f by one substep (global substep g, inside action step s)."""
-            self.substep_fused(f, g, s, n)
+        def substep(self, f: int, g: int, s: int, n: int, store: bool = False) -> None:
+            """Advance frame f by one substep (global substep g, inside action step s);
+            `store` keeps what back-propagating through it needs."""
+            self.substep_fused(f, g, s, n, store and self.requires_grad)
 
         def substep_grad(self, f: int, g: int, s: int, n: int) -> None:
             """Back-propagate through substep f, whose forward values are stored in frame f."""
@@ -469,6 +491,5 @@ def _make_class(ti: Any) -> type:
             self.grid_update.grad(f, g, s)
             self.p2g.grad(f, n)
             self.svd_grad(f, n)
-            self.trial_F.grad(f, n)
 
     return Mpm

@@ -16,7 +16,7 @@ from typing import Any
 from ninja_cli.errors import NinjaError
 
 _generation = 0
-_settings: tuple[str, str, int] | None = None
+_settings: tuple[str, str] | None = None
 
 
 def cache_dir() -> Path:
@@ -32,8 +32,8 @@ def import_taichi() -> Any:
     return ti
 
 
-def ensure(arch: str, precision: str, threads: int = 0) -> Any:
-    """Make Taichi run with (arch, precision, threads); returns the `taichi` module.
+def ensure(arch: str, precision: str) -> Any:
+    """Make Taichi run with (arch, precision); returns the `taichi` module.
 
     With the same settings the live runtime is reused, so several simulators coexist. Other
     settings need `ti.init`, which frees every field: a simulator built earlier becomes
@@ -41,7 +41,7 @@ def ensure(arch: str, precision: str, threads: int = 0) -> Any:
     """
     global _generation, _settings
     ti = import_taichi()
-    if _settings == (arch, precision, threads):
+    if _settings == (arch, precision):
         return ti  # new fields can be added to a live runtime; earlier simulators stay valid
     if arch == "cuda":
         with contextlib.redirect_stdout(sys.stderr):
@@ -54,10 +54,9 @@ def ensure(arch: str, precision: str, threads: int = 0) -> Any:
             offline_cache=True,
             offline_cache_file_path=str(cache_dir()),
             log_level=ti.WARN,
-            **({"cpu_max_num_threads": threads} if threads > 0 else {}),
         )
     _generation += 1
-    _settings = (arch, precision, threads)
+    _settings = (arch, precision)
     return ti
 
 

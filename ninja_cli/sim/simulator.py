@@ -232,7 +232,7 @@ class CuttingSim:
         for a0, a1 in chunks:  # forward: keep only the chunk boundaries
             checkpoints.append(state)
             self._write_frame0(state)
-            self._run_chunk(a0, a1)
+            self._run_chunk(a0, a1, store=a1 == n_steps)  # the last chunk is not recomputed
             state = self._read_frame((a1 - a0) * n_sub)
         self._check_bounds(state[0])
         energy = m.work.to_numpy()[: self.n_scenes, :n_steps].copy()
@@ -244,7 +244,7 @@ class CuttingSim:
         for (a0, a1), start in zip(reversed(chunks), reversed(checkpoints), strict=True):
             if carry is not None:  # the last chunk's frames are still there from the forward pass
                 self._write_frame0(start)
-                self._run_chunk(a0, a1)  # recompute, storing every frame of the chunk
+                self._run_chunk(a0, a1, store=True)  # recompute, keeping every intermediate
             m.clear_grads((a1 - a0) * n_sub + 1, self.n)
             m.work.grad.from_numpy(work_grad.astype(real))
             last = (a1 - a0) * n_sub
@@ -258,11 +258,11 @@ class CuttingSim:
         self.last_timing = {"forward_s": t1 - t0, "backward_s": time.perf_counter() - t1}
         return energy * self.energy_scale, grad
 
-    def _run_chunk(self, a0: int, a1: int) -> None:
+    def _run_chunk(self, a0: int, a1: int, store: bool) -> None:
         n_sub = self.config.substeps_per_action
         for s in range(a0, a1):
             for j in range(n_sub):
-                self.mpm.substep((s - a0) * n_sub + j, s * n_sub + j, s, self.n)
+                self.mpm.substep((s - a0) * n_sub + j, s * n_sub + j, s, self.n, store)
 
     def energy_and_action_grad(
         self, starts: np.ndarray, actions: np.ndarray, weights: np.ndarray
