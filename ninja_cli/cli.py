@@ -219,6 +219,7 @@ def optimize_demos(
 
     with user_errors():
         traj, sim, default_batch = stage.optimize_preset(preset)
+        eval_sim = stage.evaluation_preset(preset) if dim == 2 else None
         if dim not in (2, 3):
             raise ConfigError(f"--dim must be 2 or 3, got {dim}")
         if dim == 3:
@@ -231,7 +232,9 @@ def optimize_demos(
         if not resume:
             stage.discard_runs(store)
         with progress_bars() as on_step:
-            summaries = stage.run(store, cores, traj, sim, settings, list(energy_weight or []), on_step)
+            summaries = stage.run(
+                store, cores, traj, sim, settings, list(energy_weight or []), on_step, eval_sim
+            )
     if json_out:
         emit_json(summaries if len(summaries) > 1 else summaries[0])
         return

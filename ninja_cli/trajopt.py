@@ -136,8 +136,12 @@ def optimize_batch(
     scene: SceneConfig,
     lrs: list[float] | None = None,
     on_iter: Callable[[int, np.ndarray], None] | None = None,
+    evaluator: CuttingSim | None = None,
 ) -> list[DemoResult]:
-    """Optimize one demo per contour, all in one batched simulator; returns them in order."""
+    """Optimize one demo per contour, all in one batched simulator; returns them in order.
+
+    The final paths are rolled out on `evaluator` (default: `sim`) for their energy and
+    physical cut."""
     n, T = len(contours), cfg.n_actions
     lrs = lrs or [cfg.lr] * n
     sim.load(contours)
@@ -208,7 +212,9 @@ def optimize_batch(
             for s, a in zip(final_starts, final_actions, strict=True)
         ]
     )
-    rollout = sim.rollout(final_poses)
+    if evaluator is not None:
+        evaluator.load(contours)
+    rollout = (evaluator or sim).rollout(final_poses)
     init_start, init_actions = initial_design(scene, n_actions=T)
     init_poses = np.asarray(kinematics.poses_from_actions(init_start, init_actions))
     for b in range(n):
@@ -243,7 +249,14 @@ def is_finite_result(result: DemoResult) -> bool:
     )
 
 
-_SIMS: dict[Any, CuttingSim] = {}
+_SIMS: dict[tuple[SimConfig, bool], CuttingSim] = {}
+
+
+def _cached_sim(config: SimConfig, requires_grad: bool) -> CuttingSim:
+    key = (config, requires_grad)
+    if key not in _SIMS or not _SIMS[key].alive:
+        _SIMS[key] = CuttingSim(config, requires_grad=requires_grad)
+    return _SIMS[key]
 
 
 def run_job(
@@ -252,22 +265,23 @@ def run_job(
     sim_config: SimConfig,
     cfg: TrajOptConfig,
     scene: SceneConfig,
+    eval_config: SimConfig | None = None,
     max_retries: int = 2,
     progress: Any = None,
 ) -> list[DemoResult]:
     """A worker's unit: optimize a batch of demos; demos that diverge are retried alone with
     half the learning rate, up to `max_retries` times, and returned with `failed` set if they
-    never converge. The simulator is built once per process and reused for later jobs.
+    never converge. Simulators are built once per process and reused for later jobs.
+    `eval_config`: where the final paths are measured (default: the optimization's grid).
     `progress.put` (if given) receives (core indices, iteration, iterations, mean loss)."""
-    if sim_config not in _SIMS or not _SIMS[sim_config].alive:
-        _SIMS[sim_config] = CuttingSim(sim_config, requires_grad=True)
-    sim = _SIMS[sim_config]
+    sim = _cached_sim(sim_config, requires_grad=True)
+    evaluator = _cached_sim(eval_config, requires_grad=False) if eval_config is not None else None
 
     def on_iter(it: int, totals: np.ndarray) -> None:
         if progress is not None:  # (core indices, iterations done, of, mean total loss)
             progress.put((tuple(core_indices), it + 1, cfg.iters, float(np.nanmean(totals))))
 
-    results = optimize_batch(sim, contours, core_indices, cfg, scene, on_iter=on_iter)
+    results = optimize_batch(sim, contours, core_indices, cfg, scene, on_iter=on_iter, evaluator=evaluator)
     for attempt in range(1, max_retries + 1):
         redo = [i for i, r in enumerate(results) if not is_finite_result(r)]
         if not redo:
@@ -279,6 +293,7 @@ def run_job(
             cfg,
             scene,
             lrs=[cfg.lr * 0.5**attempt] * len(redo),
+            evaluator=evaluator,
         )
         for i, r in zip(redo, retried, strict=True):
             if not is_finite_result(r):

@@ -38,6 +38,13 @@ def optimize_preset(preset: Preset) -> tuple[TrajOptConfig, SimConfig, int]:
     return TrajOptConfig(iters=300), dataclasses.replace(sim_preset(Preset.paper), max_actions=60), 8
 
 
+def evaluation_preset(preset: Preset) -> SimConfig | None:
+    """Where the final path's energy and physical cut are measured, if not on the optimization
+    grid: quick optimizes on the tiny grid, whose energies are ~40% high (docs/benchmarks.md),
+    so its demos are re-measured once on the quick grid."""
+    return dataclasses.replace(sim_preset(Preset.quick), max_actions=60) if preset is Preset.quick else None
+
+
 @dataclass(frozen=True)
 class RunSettings:
     executor: Executor = Executor.local
@@ -83,6 +90,7 @@ def run_one(
     settings: RunSettings,
     scene: SceneConfig,
     on_step: Progress | None = None,
+    eval_sim: SimConfig | None = None,
 ) -> DemosSummary:
     """Optimize (or finish optimizing) every train core's demo for one energy weight, then commit."""
     t0 = time.perf_counter()
@@ -92,12 +100,16 @@ def run_one(
             f"{cores.dataset.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
         )
     sim = dataclasses.replace(sim, batch=settings.batch, max_actions=max(sim.max_actions, traj.n_actions))
+    if eval_sim is not None:
+        eval_sim = dataclasses.replace(
+            eval_sim, batch=settings.batch, max_actions=max(eval_sim.max_actions, traj.n_actions)
+        )
     identity = {
         "cores": cores.dataset.as_parent(),
         "traj": to_params(traj),
         "sim": to_params(sim),
         "scene": to_params(scene),
-    }
+    } | ({"eval_sim": to_params(eval_sim)} if eval_sim is not None else {})
     run = RunDir(store, "optimize-demos", identity)
     done = {int(k.removeprefix("demo_")) for k in run.done() if k.startswith("demo_")}
     pending = [i for i in train if i not in done]
@@ -107,6 +119,7 @@ def run_one(
             "core_indices": batch,
             "contours": [cores.contour(i) for i in batch],
             "sim_config": sim,
+            "eval_config": eval_sim,
             "cfg": traj,
             "scene": scene,
         }
@@ -150,6 +163,7 @@ def run_one(
     params = {
         "traj": to_params(traj),
         "sim": to_params(sim),
+        "eval_sim": to_params(eval_sim) if eval_sim is not None else None,
         "run": to_params(settings) | {"executor": settings.executor.value},
     }
     with writer(store, "demos", stage="optimize-demos", params=params, parents=[cores.dataset]) as w:
@@ -181,14 +195,18 @@ def run(
     settings: RunSettings,
     energy_weights: list[float],
     on_step: Progress | None = None,
+    eval_sim: SimConfig | None = None,
 ) -> list[DemosSummary]:
-    """One demos version per energy weight, in the order given."""
+    """One demos version per energy weight, in the order given. `eval_sim`: where the final
+    paths' energy and physical cut are measured (default: the optimization's simulator)."""
     cores = CoreSet(store.open(cores_ref, expect_kind="cores"))
     scene = cores.scene
     weights = energy_weights or [traj.energy_weight]
     if any(not np.isfinite(w) or w < 0 for w in weights):
         raise NinjaError(f"--energy-weight values must be non-negative numbers, got {weights}")
     return [
-        run_one(store, cores, dataclasses.replace(traj, energy_weight=w), sim, settings, scene, on_step)
+        run_one(
+            store, cores, dataclasses.replace(traj, energy_weight=w), sim, settings, scene, on_step, eval_sim
+        )
         for w in weights
     ]

@@ -61,6 +61,19 @@ def test_a_demo_does_not_depend_on_its_batch() -> None:
     assert np.array_equal(together[1].history, alone[0].history)
 
 
+def test_final_paths_are_measured_on_the_evaluation_grid() -> None:
+    """quick optimizes on the tiny grid but reports energy and physical cut from a finer one."""
+    contour = generate_core(CoresConfig(), SCENE, "train", "spline3", 0).contour
+    fine = dataclasses.replace(SIM, dx=0.008, batch=1)
+    cfg = dataclasses.replace(TRAJ, iters=1)
+    [result] = trajopt.run_job([0], [contour], SIM, cfg, SCENE, eval_config=fine)
+    check = CuttingSim(fine)
+    check.load([contour])
+    assert np.array_equal(result.energy, check.rollout(result.poses[None]).energy[0].astype(np.float64))
+    [coarse] = trajopt.run_job([0], [contour], SIM, cfg, SCENE)
+    assert np.array_equal(coarse.poses, result.poses) and not np.array_equal(coarse.energy, result.energy)
+
+
 def test_divergence_is_retried_at_half_the_learning_rate(monkeypatch: pytest.MonkeyPatch) -> None:
     """A loss that is NaN once is retried and converges; one that stays NaN is reported."""
     contours = [generate_core(CoresConfig(), SCENE, "train", "spline3", i).contour for i in range(2)]
@@ -89,8 +102,8 @@ def test_failed_demos_block_the_commit_unless_allowed(
 ) -> None:
     real = trajopt.optimize_batch
 
-    def one_fails(sim, contours, core_indices, cfg, scene, lrs=None, on_iter=None):
-        results = real(sim, contours, core_indices, cfg, scene, lrs, on_iter)
+    def one_fails(*args, **kwargs):
+        results = real(*args, **kwargs)
         for r in results:
             if r.core_index == 1:
                 r.failed = "loss exploded at iteration 0"
