@@ -22,7 +22,7 @@ from ninja_cli.config import CoresConfig, SceneConfig
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.geometry.shapes import IN_DISTRIBUTION
 from ninja_cli.sim.config import SimConfig
-from ninja_cli.sim.simulator import CuttingSim
+from ninja_cli.sim.simulator import ENERGY_UNIT, CuttingSim
 from ninja_cli.sim.trajectories import initial_design, straight
 
 # name → (dx, stiffness scale); "quick", "tiny" and "paper" are the presets' settings
@@ -58,7 +58,7 @@ def run_setting(dx: float, s: float, scene: SceneConfig, contour: np.ndarray) ->
     t0 = time.perf_counter()
     out = sim.rollout(np.stack([padded, init_poses]))
     seconds = time.perf_counter() - t0
-    raw = out.energy / sim.energy_scale  # work units, before ENERGY_UNIT
+    raw = out.energy / ENERGY_UNIT  # work / stiffness scale, before the unit
     return {
         "dx": dx,
         "stiffness_scale": s,

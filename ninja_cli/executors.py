@@ -8,8 +8,10 @@ Taichi is initialised inside each worker (spawned, never forked, so no runtime i
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from collections.abc import Callable, Iterator
 from enum import Enum
+from pathlib import Path
 from typing import Any
 
 from ninja_cli.errors import NinjaError
@@ -67,6 +69,17 @@ def run_jobs(
                 pending[0][1].wait(0.2)
 
 
+def _use_token_auth_if_available() -> None:
+    """`ray start` (Ray ≥ 2.5x) turns on token authentication and stores the token in
+    ~/.ray/auth_token, but a client only sends it with RAY_AUTH_MODE=token; without, connecting
+    fails with a bare "Failed to connect". Clusters without authentication accept it too."""
+    if "RAY_AUTH_MODE" in os.environ:
+        return
+    token_file = Path(os.environ.get("RAY_AUTH_TOKEN_PATH", Path.home() / ".ray" / "auth_token"))
+    if "RAY_AUTH_TOKEN" in os.environ or token_file.is_file():
+        os.environ["RAY_AUTH_MODE"] = "token"
+
+
 def _run_ray(
     fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None
 ) -> Iterator:
@@ -78,6 +91,7 @@ def _run_ray(
     if started_here:
         try:
             if address:
+                _use_token_auth_if_available()
                 ray.init(address=address, log_to_driver=False)
             else:
                 ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)

@@ -5,10 +5,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -129,23 +133,69 @@ def _demos_arrays(store: Store, ref: str) -> dict[str, np.ndarray]:
     return {k: g[k][...] for k in ("data/action", "data/pose", "meta/cut_geometric", "history/loss")}
 
 
-def test_executors_agree(two_core_store: Store, tmp_path: Path) -> None:
-    """In-process, two spawned workers and a local Ray cluster give the same demos, bit for
-    bit: on a CPU every kernel loop is serial, so sums never change order."""
+@pytest.fixture()
+def ray_cluster() -> Iterator[str]:
+    """A real Ray head node on loopback, as `ray start` makes one, stopped afterwards."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # Ray's socket paths must stay short
+    head = subprocess.Popen(
+        [
+            str(Path(sys.executable).with_name("ray")),
+            "start",
+            "--head",
+            "--block",
+            f"--port={port}",
+            "--node-ip-address=127.0.0.1",
+            "--num-cpus=2",
+            "--include-dashboard=false",
+            "--disable-usage-stats",
+            f"--temp-dir={temp}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # the head's GCS accepts connections once the cluster is up
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert head.poll() is None and time.monotonic() < deadline, "the Ray head node did not start"
+            time.sleep(0.5)
+        yield f"127.0.0.1:{port}"
+    finally:
+        os.killpg(head.pid, signal.SIGINT)  # `ray start --block` stops its processes on SIGINT
+        try:
+            head.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_executors_agree(two_core_store: Store, ray_cluster: str) -> None:
+    """In-process, two spawned workers, a Ray instance started for the run and a running Ray
+    cluster reached by address give the same demos, bit for bit: on a CPU every kernel loop
+    is serial, so sums never change order."""
     traj = dataclasses.replace(TRAJ, iters=2)
     refs = {}
     for name, settings in {
         "inline": optimize_demos.RunSettings(batch=1, workers=1),
         "spawn": optimize_demos.RunSettings(batch=1, workers=2),
         "ray": optimize_demos.RunSettings(executor=Executor.ray, batch=1, workers=2),
+        "ray-cluster": optimize_demos.RunSettings(executor=Executor.ray, batch=1, ray_address=ray_cluster),
     }.items():
         [summary] = optimize_demos.run(two_core_store, "cores@latest", traj, SIM, settings, [])
         refs[name] = summary.ref
     base = _demos_arrays(two_core_store, refs["inline"])
-    for name in ("spawn", "ray"):
+    for name in ("spawn", "ray", "ray-cluster"):
         other = _demos_arrays(two_core_store, refs[name])
         for key in base:
             assert np.array_equal(base[key], other[key]), (name, key, np.abs(base[key] - other[key]).max())
+    runs = [DemoSet(two_core_store.open(refs[name])).dataset.attrs for name in ("ray-cluster", "inline")]
+    assert runs[0]["params"]["run"]["ray_address"] == ray_cluster
 
 
 def _cli(data: Path, *extra: str) -> list[str]:
