@@ -192,6 +192,18 @@ def test_runs_are_bit_for_bit(tiny_sim: CuttingSim) -> None:
     assert np.array_equal(runs[0].positions[0], runs[1].positions[0])
 
 
+def test_a_gradient_pass_sees_the_energies_of_a_plain_rollout(tiny_sim: CuttingSim) -> None:
+    """The gradient's forward pass runs the same arithmetic as a rollout (to the bit), so the
+    energies an optimizer sees are the ones the demos report."""
+    grad_sim = CuttingSim(dataclasses.replace(TINY, batch=2), requires_grad=True)
+    poses = np.stack([straight_poses(12)] * 2)
+    for sim in (grad_sim, tiny_sim):
+        sim.load([CORE, None])
+    energy, grad = grad_sim.energy_and_grad(poses, np.ones((2, 12)))
+    assert np.array_equal(energy, tiny_sim.rollout(poses).energy)
+    assert np.all(np.isfinite(grad)) and np.abs(grad).max() > 0
+
+
 def test_a_second_simulator_in_the_same_process_works() -> None:
     """Building another simulator re-initialises Taichi; the old one says so instead of crashing."""
     first = CuttingSim(TINY)

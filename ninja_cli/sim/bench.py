@@ -113,7 +113,7 @@ def task_gradient(preset: str = "tiny", n_actions: int = 10, dim: int = 2, batch
     forward = time.perf_counter() - t0
     sim = CuttingSim(cfg, requires_grad=True)
     sim.load([None] * batch)
-    sim.energy_and_grad(_straight_poses(1, batch), np.ones((batch, 1)))  # compile
+    sim.energy_and_grad(_straight_poses(2, batch), np.ones((batch, 2)))  # compile (2 chunks: both kernels)
     sim.energy_and_grad(_straight_poses(n_actions, batch), np.ones((batch, n_actions)))
     timing = sim.last_timing
     return {
@@ -130,13 +130,14 @@ def task_gradient(preset: str = "tiny", n_actions: int = 10, dim: int = 2, batch
 
 
 def task_compile(dim: int = 3, grad: bool = False) -> dict[str, Any]:
-    """Time to build and run one action (dominated by compiling or loading kernels)."""
+    """Time to build and run one action, or a 2-action gradient that needs every kernel
+    (dominated by compiling or loading kernels)."""
     cfg = dataclasses.replace(sim_preset(Preset.tiny, dim), max_actions=2)
     t0 = time.perf_counter()
     sim = CuttingSim(cfg, requires_grad=grad)
     sim.load([None])
     if grad:
-        sim.energy_and_grad(_straight_poses(1), np.ones((1, 1)))
+        sim.energy_and_grad(_straight_poses(2), np.ones((1, 2)))
     else:
         sim.rollout(_straight_poses(1))
     return {"dim": dim, "grad": grad, "seconds": time.perf_counter() - t0}

@@ -150,10 +150,13 @@ def _make_class(ti: Any) -> type:
             )
 
         @ti.func
-        def elastoplastic(self, F_tmp, U, sig, V):
+        def elastoplastic(self, F_tmp, U, sig, V, differentiable: ti.template()):
             """Von Mises return mapping in Hencky strain, then fixed-corotated Kirchhoff stress.
 
             When nothing yields F passes through untouched, so the SVD only enters through R.
+            `differentiable` takes the branch-free form the per-phase kernels' adjoints need; the
+            fused kernel, never differentiated by Taichi, branches, so a gradient pass's forward
+            values equal a plain rollout's to the bit (its adjoint sees them to round-off).
             """
             mu, lam, tau_y = self.prm[P_MU], self.prm[P_LAM], self.prm[P_YIELD]
             sig_c = ti.max(sig, 0.05)  # guards log and the SVD gradient against collapsed cells
@@ -162,7 +165,7 @@ def _make_class(ti: Any) -> type:
             eps_norm = ti.sqrt(eps_hat.dot(eps_hat) + 1e-8)
             d_gamma = eps_norm - tau_y / (2.0 * mu)
             F_new = F_tmp
-            if ti.static(self.requires_grad):
+            if ti.static(differentiable):
                 eps_new = eps - ti.max(d_gamma, 0.0) / eps_norm * eps_hat
                 F_yield = U @ self.diag(ti.exp(eps_new)) @ V.transpose()
                 # A blend, not ti.select or an `if`: both compile into reverse kernels that load
@@ -242,10 +245,10 @@ def _make_class(ti: Any) -> type:
         # Loop bodies are funcs so the differentiable kernels (one phase each) and the fused
         # forward-only kernel run the same physics.
         @ti.func
-        def p2g_particle(self, f, p, F_tmp, U, sig, V):
+        def p2g_particle(self, f, p, F_tmp, U, sig, V, differentiable: ti.template()):
             b = self.scene_of[p]
             base, fx, w = self.stencil(self.x[f, p])
-            F_new, stress = self.elastoplastic(F_tmp, U, sig, V)
+            F_new, stress = self.elastoplastic(F_tmp, U, sig, V, differentiable)
             self.F[(f + 1) % self.frames, p] = F_new
             mass = self.prm[P_MASS]
             affine = -self.prm[P_DT] * self.prm[P_VOL] * 4.0 * self.inv_dx**2 * stress + mass * self.C[f, p]
@@ -330,7 +333,7 @@ def _make_class(ti: Any) -> type:
         def p2g(self, f: ti.i32, n: ti.i32):
             ti.loop_config(serialize=self.serial)
             for p in range(n):
-                self.p2g_particle(f, p, self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p])
+                self.p2g_particle(f, p, self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p], True)
 
         @ti.kernel
         def grid_update(self, f: ti.i32, g: ti.i32, s: ti.i32):
@@ -364,7 +367,7 @@ def _make_class(ti: Any) -> type:
                     self.U[f, p] = U
                     self.sig[f, p] = sig
                     self.V[f, p] = V
-                self.p2g_particle(f, p, F_tmp, U, sig, V)
+                self.p2g_particle(f, p, F_tmp, U, sig, V, False)
             ti.loop_config(serialize=self.serial)
             for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
                 self.grid_node(f, g, s, J)
@@ -455,7 +458,7 @@ def _make_class(ti: Any) -> type:
                 )
                 U, S, V = ti.svd(F_tmp, self.real)
                 sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
-                F_new, stress = self.elastoplastic(F_tmp, U, sig, V)
+                F_new, stress = self.elastoplastic(F_tmp, U, sig, V, False)
                 for i, j in ti.static(ti.ndrange(self.dim, self.dim)):
                     F_out[p, i, j] = F_new[i, j]
                     stress_out[p, i, j] = stress[i, j]
