@@ -59,8 +59,8 @@ def main() -> None:
         report(f"quick training set, {args.workers} workers", set_s, full, 600)
     ideal = full["demos"] / args.workers
     print(
-        f"set time / one demo's: {set_s / one_s:.1f} (ideal {ideal:.1f}: {full['demos']} demos on "
-        f"{args.workers} workers); quality bar (mean cut ≥ 0.85, 0 collisions): "
+        f"set time / one demo's: {set_s / one_s:.1f} ({ideal:.1f} for {full['demos']} demos on "
+        f"{args.workers} workers without start-up costs); quality bar (mean cut ≥ 0.85, 0 collisions): "
         f"{'met' if full['mean_cut_geometric'] >= 0.85 and full['total_collisions'] == 0 else 'NOT met'}"
     )
 

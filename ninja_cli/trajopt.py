@@ -12,7 +12,7 @@ L_e follows the original's definition, the mean knife work per substep of its 30
 actions: Σ_t E_t / (30·T) with E_t our per-step energy (calibrated to the original's scale).
 
 A batch of demos is optimized together in one batched simulator; the demos do not interact,
-so each demo's result is the same whatever batch it ran in (to float round-off).
+so each demo's result is the same whatever batch it ran in (bit for bit on a CPU).
 """
 
 from __future__ import annotations

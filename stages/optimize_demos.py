@@ -9,6 +9,7 @@ one `demos` version each (the paper's Table II ablation).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -114,6 +115,8 @@ def run_one(
     done = {int(k.removeprefix("demo_")) for k in run.done() if k.startswith("demo_")}
     pending = [i for i in train if i not in done]
     resumed = len(train) - len(pending)
+    # smaller batches when there are fewer demos than workers × batch, so every worker has some
+    size = min(settings.batch, max(1, math.ceil(len(pending) / settings.workers)))
     jobs = [
         {
             "core_indices": batch,
@@ -123,7 +126,7 @@ def run_one(
             "cfg": traj,
             "scene": scene,
         }
-        for batch in _batches(pending, settings.batch)
+        for batch in _batches(pending, size)
     ]
     label = f"demos (η_e={traj.energy_weight:g})"
     if on_step:

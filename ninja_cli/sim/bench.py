@@ -30,6 +30,16 @@ from ninja_cli.sim.simulator import CuttingSim
 from ninja_cli.sim.trajectories import straight
 
 MPM99_DX = 1.0 / 128
+REPEATS = 3  # each timing is the best of this many runs: the machine is shared and noisy
+
+
+def _best_seconds(run: Callable[[], Any]) -> float:
+    best = float("inf")
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def _mpm99_config() -> SimConfig:
@@ -50,9 +60,8 @@ def task_ours_forward(dim: int = 2, preset: str = "", n_actions: int = 10, batch
     sim.load([None] * batch)
     sim.rollout(_straight_poses(1, batch))  # compiles (or loads from the offline cache)
     first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sim.rollout(_straight_poses(n_actions, batch))
-    seconds = time.perf_counter() - t0
+    poses = _straight_poses(n_actions, batch)
+    seconds = _best_seconds(lambda: sim.rollout(poses))
     substeps = n_actions * cfg.substeps_per_action
     return {
         "particles": sim.n,
@@ -87,11 +96,13 @@ def task_mpm99(substeps: int = 400) -> dict[str, Any]:
     for _ in range(20):
         module.substep()
     ti.sync()
-    t0 = time.perf_counter()
-    for _ in range(substeps):
-        module.substep()
-    ti.sync()
-    seconds = time.perf_counter() - t0
+
+    def run() -> None:
+        for _ in range(substeps):
+            module.substep()
+        ti.sync()
+
+    seconds = _best_seconds(run)
     return {
         "particles": module.n_particles,
         "grid": [module.n_grid, module.n_grid],
@@ -108,14 +119,16 @@ def task_gradient(preset: str = "tiny", n_actions: int = 10, dim: int = 2, batch
     plain = CuttingSim(cfg)
     plain.load([None] * batch)
     plain.rollout(_straight_poses(1, batch))  # compile
-    t0 = time.perf_counter()
-    plain.rollout(_straight_poses(n_actions, batch))
-    forward = time.perf_counter() - t0
+    poses = _straight_poses(n_actions, batch)
+    forward = _best_seconds(lambda: plain.rollout(poses))
     sim = CuttingSim(cfg, requires_grad=True)
     sim.load([None] * batch)
     sim.energy_and_grad(_straight_poses(2, batch), np.ones((batch, 2)))  # compile (2 chunks: both kernels)
-    sim.energy_and_grad(_straight_poses(n_actions, batch), np.ones((batch, n_actions)))
-    timing = sim.last_timing
+    timings = []
+    for _ in range(REPEATS):
+        sim.energy_and_grad(poses, np.ones((batch, n_actions)))
+        timings.append(sim.last_timing)
+    timing = min(timings, key=lambda t: t["forward_s"] + t["backward_s"])
     return {
         "particles": sim.n,
         "n_actions": n_actions,

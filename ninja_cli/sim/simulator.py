@@ -1,7 +1,8 @@
 """The cutting simulator a user drives: load cores, roll out knife paths, get energy gradients.
 
-A `CuttingSim` holds a batch of independent scenes advanced by the same kernel launches;
-launch overhead dominates small scenes on a CPU, so a batch of 8 costs far less than 8 runs.
+A `CuttingSim` holds a batch of independent scenes advanced by the same kernel launches: on a
+GPU a small scene alone leaves the device idle; on a CPU, whose loops run serially, a batch
+costs about the sum of its scenes and saves only the launches.
 Gradients use checkpoint/recompute: the state at each chunk boundary is kept on the host,
 and a chunk is re-simulated (with every intermediate stored) just before it is
 back-propagated, so memory is bounded by one chunk whatever the horizon.
