@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import socket
 from collections.abc import Callable, Iterator
 from enum import Enum
 from pathlib import Path
@@ -80,6 +81,19 @@ def _use_token_auth_if_available() -> None:
         os.environ["RAY_AUTH_MODE"] = "token"
 
 
+def _check_reachable(address: str) -> None:
+    """Fail in seconds, not after Ray's minutes of reconnecting, when nothing listens there."""
+    if address == "auto":
+        return  # Ray finds the local cluster from its own files, and says so quickly if none
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise NinjaError(f"--ray-address must be 'auto' or host:port, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as e:
+        raise NinjaError(f"cannot reach a Ray cluster at {address}: {e.strerror or e}") from None
+
+
 def _run_ray(
     fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None
 ) -> Iterator:
@@ -91,6 +105,7 @@ def _run_ray(
     if started_here:
         try:
             if address:
+                _check_reachable(address)
                 _use_token_auth_if_available()
                 ray.init(address=address, log_to_driver=False)
             else:

@@ -245,7 +245,7 @@ def test_kill_and_resume_matches_an_uninterrupted_run(tmp_path: Path) -> None:
     a = _demos_arrays(stores["killed"], "demos@v1")
     b = _demos_arrays(stores["clean"], "demos@v1")
     for key in a:
-        assert np.array_equal(a[key], b[key]), key  # one thread: bit for bit
+        assert np.array_equal(a[key], b[key]), key  # serial loops: bit for bit
     assert not list(runs.glob("*"))  # the run area is gone once committed
 
 
@@ -258,6 +258,17 @@ def test_bad_inputs(cli, tmp_path: Path) -> None:
     one_line_error(cli("optimize-demos", "--cores", "cores@v5", "--data-dir", data), "no such version")
     one_line_error(cli("optimize-demos", "--workers", "0", "--data-dir", data), "--workers")
     one_line_error(cli("optimize-demos", "--lr", "-1", "--data-dir", data), "lr")
+
+
+def test_unreachable_ray_cluster_fails_fast(cli, two_core_store: Store) -> None:
+    with socket.socket() as sock:  # a port nobody listens on
+        sock.bind(("127.0.0.1", 0))
+        closed = f"127.0.0.1:{sock.getsockname()[1]}"
+    base = ("optimize-demos", "--preset", "tiny", "--executor", "ray", "--data-dir", two_core_store.root)
+    t0 = time.monotonic()
+    one_line_error(cli(*base, "--ray-address", closed), "cannot reach a Ray cluster", closed)
+    one_line_error(cli(*base, "--ray-address", "nowhere"), "--ray-address must be")
+    assert time.monotonic() - t0 < 60
 
 
 def test_energy_weight_ablation_writes_one_version_per_weight(two_core_store: Store) -> None:
