@@ -5,10 +5,11 @@ One substep reads top to bottom as the physics does (Hu et al. 2018, MLS-MPM):
     (gravity, board, clamp, core, knife; work done by the knife)  →  G2P.
 Everything has a frame axis over one checkpoint chunk (`x[f, p]`, `grid_m[f, b, i, j]`;
 kernels read frame f and write f + 1, never in place) so Taichi autodiff stays legal and the
-backward pass, after recomputing the chunk from its checkpoint, runs each phase's `.grad` in
-reverse without recomputing grids a second time. Without gradients there are two frames,
-used alternately. SVD has a hand-written backward (`svd_grad`): differentiating Taichi's
-iterative SVD is not reliable.
+backward pass, after recomputing the chunk from its checkpoint, runs per substep one
+Taichi-generated adjoint (`substep_ad.grad`: G2P, grid, P2G in reverse) and the hand-written
+SVD backward (`svd_grad`: differentiating Taichi's iterative SVD is not reliable), without
+recomputing grids a second time. Without gradients there are two frames, used alternately.
+On a CPU every loop is serial (see `Mpm.__init__`).
 
 Differentiated kernels are branch-free single assignment (`ti.select`, fresh names): a local
 reassigned under an `if` compiles into silently wrong gradients (machine-notes, trap 1).
@@ -154,7 +155,7 @@ def _make_class(ti: Any) -> type:
             """Von Mises return mapping in Hencky strain, then fixed-corotated Kirchhoff stress.
 
             When nothing yields F passes through untouched, so the SVD only enters through R.
-            `differentiable` takes the branch-free form the per-phase kernels' adjoints need; the
+            `differentiable` takes the branch-free form `substep_ad`'s adjoint needs; the
             fused kernel, never differentiated by Taichi, branches, so a gradient pass's forward
             values equal a plain rollout's to the bit (its adjoint sees them to round-off).
             """
@@ -209,8 +210,7 @@ def _make_class(ti: Any) -> type:
             return s_all, m_all
 
         # ---- kernels: one substep ----------------------------------------------------------
-        # Per-phase kernels: never launched forward (the fused kernel does that); their `.grad`
-        # adjoints, run in reverse order, and the hand-written `svd_grad` are the backward pass.
+        # The backward pass: `substep_ad.grad`, then the hand-written `svd_grad`.
         @ti.kernel
         def svd_grad(self, f: ti.i32, n: ti.i32):
             """dL/dF_tmp from dL/dU, dL/dσ, dL/dV (Townsend's formula, split for stability),
@@ -330,19 +330,16 @@ def _make_class(ti: Any) -> type:
             self.x[nf, p] = self.x[f, p] + self.prm[P_DT] * new_v
 
         @ti.kernel
-        def p2g(self, f: ti.i32, n: ti.i32):
+        def substep_ad(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32):
+            """The substep from the stored SVD on, for Taichi to differentiate: never launched
+            forward (the fused kernel stored its values), only its `.grad`, which runs the three
+            loops' adjoints in reverse order in one launch."""
             ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.p2g_particle(f, p, self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p], True)
-
-        @ti.kernel
-        def grid_update(self, f: ti.i32, g: ti.i32, s: ti.i32):
             ti.loop_config(serialize=self.serial)
             for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
                 self.grid_node(f, g, s, J)
-
-        @ti.kernel
-        def g2p(self, f: ti.i32, n: ti.i32):
             ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.g2p_particle(f, p)
@@ -350,7 +347,7 @@ def _make_class(ti: Any) -> type:
         @ti.kernel
         def substep_fused(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32, store: ti.template()):
             """A whole substep in one launch. With `store` it also keeps the intermediates that
-            the per-phase `.grad` kernels read (the recompute pass); without, it only advances
+            the backward kernels read (the recompute pass); without, it only advances
             the state (rollouts, and the gradient's forward pass up to its last chunk)."""
             ti.loop_config(serialize=self.serial)
             for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
@@ -490,9 +487,7 @@ def _make_class(ti: Any) -> type:
 
         def substep_grad(self, f: int, g: int, s: int, n: int) -> None:
             """Back-propagate through substep f, whose forward values are stored in frame f."""
-            self.g2p.grad(f, n)
-            self.grid_update.grad(f, g, s)
-            self.p2g.grad(f, n)
+            self.substep_ad.grad(f, g, s, n)
             self.svd_grad(f, n)
 
     return Mpm
