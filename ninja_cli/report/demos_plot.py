@@ -65,7 +65,7 @@ def plot_demos(demos: DemoSet, cores: CoreSet | None, path: Path, *, max_demos: 
         for ax in (ax_loss, ax_energy):
             ax.tick_params(labelsize=7)
     fig.suptitle(f"{demos.dataset.ref}: {len(demos)} demos", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / (3.0 * n)))  # room for the title
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
