@@ -154,3 +154,17 @@ def test_config_checks_name_the_bad_value() -> None:
         dataclasses.replace(CoresConfig(), n_train=-1)
     with pytest.raises(ValueError, match="resolution"):
         ImageConfig(resolution=2)
+
+
+def test_many_cores_rasterize_in_worker_processes_to_the_same_bits() -> None:
+    from ninja_cli.geometry.coreset import _rasterize_all
+
+    image = ImageConfig(resolution=128)
+    cores = [
+        generate_core(CoresConfig(contour_samples=200), SceneConfig(), "train", "spline3", i)
+        for i in range(64)
+    ]
+    parallel = list(_rasterize_all(cores, image))  # 64 cores at 128²: the worker-process path
+    for core, (mask, sdf) in zip(cores, parallel, strict=True):
+        serial_mask, serial_sdf = rasterize(core.contour, image)
+        assert np.array_equal(mask, serial_mask) and np.array_equal(sdf, serial_sdf)

@@ -7,7 +7,11 @@ of arrays rather than thousands of tiny ones.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import itertools
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -47,6 +51,18 @@ def _concat(parts: list[np.ndarray], width: int, dtype: str) -> tuple[np.ndarray
     return data, ends
 
 
+def _rasterize_all(cores: list[Core], image: ImageConfig) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Masks and exact SDFs in core order; many cores at high resolution (the paper preset:
+    400 at 256², ~0.7 s each) are spread over worker processes, one per CPU."""
+    contours = [core.contour for core in cores]
+    workers = os.cpu_count() or 1
+    if workers == 1 or len(cores) * image.resolution**2 < 64 * 128**2:
+        yield from (rasterize(c, image) for c in contours)
+        return
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield from pool.map(rasterize, contours, itertools.repeat(image), chunksize=4)
+
+
 def write_cores(
     w: DatasetWriter,
     cores: list[Core],
@@ -60,8 +76,7 @@ def write_cores(
     sdfs = np.zeros((n, res, res), np.float32)
     vertices, faces = [], []
     params = np.full((n, MAX_PARAMS), np.nan)
-    for i, core in enumerate(cores):
-        masks[i], sdfs[i] = rasterize(core.contour, image)
+    for i, (core, (masks[i], sdfs[i])) in enumerate(zip(cores, _rasterize_all(cores, image), strict=True)):
         mesh = extrude(core.contour, scene.core_z)
         vertices.append(np.asarray(mesh.vertices))
         faces.append(np.asarray(mesh.faces))
