@@ -183,7 +183,11 @@ def import_cores(
 def optimize_demos(
     cores: Annotated[str, typer.Option(help="Cores dataset; one demo per train core.")] = "cores@latest",
     preset: Annotated[
-        Preset, typer.Option(help="tiny (tests), quick (laptop), paper (300 iterations).")
+        Preset,
+        typer.Option(
+            help="tiny (tests); quick (laptop: optimized on the tiny grid, measured on the quick one); "
+            "paper (300 iterations on the paper grid)."
+        ),
     ] = Preset.quick,
     iters: Annotated[int | None, typer.Option(help="Adam iterations. Default: the preset's.")] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate on the normalized actions.")] = 1e-2,
