@@ -22,6 +22,14 @@ PresetOpt = Annotated[Preset, typer.Option(help="Resolution: tiny (tests), quick
 Arch = Annotated[str, typer.Option(help="cpu, or cuda where a GPU is present.")]
 
 
+def _check_arch(arch: str) -> None:
+    from ninja_cli.sim import runtime
+
+    if arch not in ("cpu", "cuda"):
+        raise ConfigError(f"--arch must be cpu or cuda, got {arch}")
+    runtime.check_arch(arch)
+
+
 def _config(preset: Preset, dim: int, precision: str, arch: str):
     from ninja_cli.sim.config import sim_preset
 
@@ -29,8 +37,7 @@ def _config(preset: Preset, dim: int, precision: str, arch: str):
         raise ConfigError(f"--dim must be 2 or 3, got {dim}")
     if precision not in ("f32", "f64"):
         raise ConfigError(f"--precision must be f32 or f64, got {precision}")
-    if arch not in ("cpu", "cuda"):
-        raise ConfigError(f"--arch must be cpu or cuda, got {arch}")
+    _check_arch(arch)
     return dataclasses.replace(sim_preset(preset, dim), precision=precision, arch=arch)
 
 
@@ -140,6 +147,7 @@ def grad_check(
     preset: PresetOpt = Preset.tiny,
     core: Annotated[str, typer.Option(help="'none' (default) or a cores reference to cut near.")] = "none",
     index: Annotated[int, typer.Option(help="Which core, with --core.")] = 0,
+    arch: Arch = "cpu",
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -150,7 +158,7 @@ def grad_check(
     from ninja_cli.sim import run as sim_run
 
     with user_errors():
-        config = _config(preset, dim, "f64", "cpu")
+        config = _config(preset, dim, "f64", arch)
         contour = _contour(core, index, data_dir)
         err.print(f"checking {dim}D gradients (the first run compiles the kernels)…")
         result = sim_run.grad_check(config, contour)
@@ -171,6 +179,7 @@ def bench(
     with_3d_grad: Annotated[
         bool, typer.Option("--with-3d-grad", help="Also time the 3D gradient kernels' compile (minutes).")
     ] = False,
+    arch: Arch = "cpu",
     json_out: JsonOut = False,
 ) -> None:
     """Throughput vs Taichi's mpm99 example, backward/forward cost, batching, memory, compile times.
@@ -180,8 +189,11 @@ def bench(
     from ninja_cli.sim import bench as sim_bench
 
     with user_errors():
+        _check_arch(arch)
         results = sim_bench.run_all(
-            on_step=lambda what: err.print(f"[dim]benchmark: {what}…[/dim]"), with_3d_grad=with_3d_grad
+            on_step=lambda what: err.print(f"[dim]benchmark: {what}…[/dim]"),
+            with_3d_grad=with_3d_grad,
+            arch=arch,
         )
     if json_out:
         emit_json(results)

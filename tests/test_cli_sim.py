@@ -8,6 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from ninja_cli.sim import runtime
 from ninja_cli.store import Store
 from tests.test_cli import one_line_error
 
@@ -55,6 +58,16 @@ def test_rollout_bad_inputs(cli, tiny_store: Store, tmp_path: Path) -> None:
     one_line_error(cli("sim", "rollout", "--data-dir", d, "--out", tmp_path / "x.jpg"), ".png or .gif")
     one_line_error(cli("sim", "rollout", "--core", "cores@v7", "--data-dir", d), "no such version")
     one_line_error(cli("sim", "rollout", "--data-dir", d, "--arch", "tpu"), "--arch")
+
+
+def test_cuda_without_a_gpu_is_a_one_line_error(cli) -> None:
+    """Taichi itself would fall back to the CPU with a warning; the commands say so and stop."""
+    ti = runtime.import_taichi()
+    if ti.lang.misc.is_arch_supported(ti.cuda):
+        pytest.skip("a CUDA device is present")
+    for command in (("sim", "bench"), ("sim", "grad-check"), ("sim", "rollout", "--core", "none")):
+        one_line_error(cli(*command, "--arch", "cuda"), "CUDA was requested")
+    one_line_error(cli("sim", "bench", "--arch", "tpu"), "--arch")
 
 
 def test_grad_check_passes_and_compiles_without_autodiff_warnings(tmp_path: Path) -> None:

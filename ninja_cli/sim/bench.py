@@ -52,9 +52,11 @@ def _straight_poses(n: int, batch: int = 1) -> np.ndarray:
     return np.stack([kinematics.poses_from_actions(start, np.zeros((n, 2)))] * batch)
 
 
-def task_ours_forward(dim: int = 2, preset: str = "", n_actions: int = 10, batch: int = 1) -> dict[str, Any]:
+def task_ours_forward(
+    dim: int = 2, preset: str = "", n_actions: int = 10, batch: int = 1, arch: str = "cpu"
+) -> dict[str, Any]:
     cfg = _mpm99_config() if not preset else sim_preset(Preset(preset), dim)
-    cfg = dataclasses.replace(cfg, batch=batch, max_actions=max(n_actions, 2))
+    cfg = dataclasses.replace(cfg, batch=batch, max_actions=max(n_actions, 2), arch=arch)
     t0 = time.perf_counter()
     sim = CuttingSim(cfg)
     sim.load([None] * batch)
@@ -75,13 +77,15 @@ def task_ours_forward(dim: int = 2, preset: str = "", n_actions: int = 10, batch
     }
 
 
-def task_mpm99(substeps: int = 400) -> dict[str, Any]:
+def task_mpm99(substeps: int = 400, arch: str = "cpu") -> dict[str, Any]:
     """Taichi's shipped example, imported (its module runs ti.init) and stepped without its GUI."""
     import importlib.util
 
     from ninja_cli.sim import runtime
 
-    os.environ["TI_ARCH"] = "x64"  # its ti.init(arch=ti.gpu) would probe GPU drivers (and crash) here
+    runtime.check_arch(arch)  # a clear error, not Taichi's silent CPU fallback, without a GPU
+    # its own ti.init(arch=ti.gpu) would probe GPU drivers (and crash) on a CPU-only machine
+    os.environ["TI_ARCH"] = "cuda" if arch == "cuda" else "x64"
     ti = runtime.import_taichi()
     path = Path(ti.__file__).parent / "examples" / "simulation" / "mpm99.py"
     if not path.is_file():
@@ -113,9 +117,13 @@ def task_mpm99(substeps: int = 400) -> dict[str, Any]:
     }
 
 
-def task_gradient(preset: str = "tiny", n_actions: int = 10, dim: int = 2, batch: int = 1) -> dict[str, Any]:
+def task_gradient(
+    preset: str = "tiny", n_actions: int = 10, dim: int = 2, batch: int = 1, arch: str = "cpu"
+) -> dict[str, Any]:
     """Forward (no-grad, fused) vs the gradient pass (forward with checkpoints, then backward)."""
-    cfg = dataclasses.replace(sim_preset(Preset(preset), dim), max_actions=max(n_actions, 2), batch=batch)
+    cfg = dataclasses.replace(
+        sim_preset(Preset(preset), dim), max_actions=max(n_actions, 2), batch=batch, arch=arch
+    )
     plain = CuttingSim(cfg)
     plain.load([None] * batch)
     plain.rollout(_straight_poses(1, batch))  # compile
@@ -142,10 +150,10 @@ def task_gradient(preset: str = "tiny", n_actions: int = 10, dim: int = 2, batch
     }
 
 
-def task_compile(dim: int = 3, grad: bool = False) -> dict[str, Any]:
+def task_compile(dim: int = 3, grad: bool = False, arch: str = "cpu") -> dict[str, Any]:
     """Time to build and run one action, or a 2-action gradient that needs every kernel
     (dominated by compiling or loading kernels)."""
-    cfg = dataclasses.replace(sim_preset(Preset.tiny, dim), max_actions=2)
+    cfg = dataclasses.replace(sim_preset(Preset.tiny, dim), max_actions=2, arch=arch)
     t0 = time.perf_counter()
     sim = CuttingSim(cfg, requires_grad=grad)
     sim.load([None])
@@ -179,44 +187,48 @@ def run_task(
         env=env,
     )
     if proc.returncode != 0:
-        raise NinjaError(f"benchmark task {name} failed: {proc.stderr.strip().splitlines()[-1:]}")
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise NinjaError(f"benchmark task {name} failed: {last}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def run_all(on_step: Callable[[str], None] | None = None, with_3d_grad: bool = False) -> dict[str, Any]:
-    """The benchmark suite the `sim bench` command prints; ratios are measured in this run."""
+def run_all(
+    on_step: Callable[[str], None] | None = None, with_3d_grad: bool = False, arch: str = "cpu"
+) -> dict[str, Any]:
+    """The benchmark suite the `sim bench` command prints; ratios are measured in this run.
+    Peak memory is the host process's (on a GPU it does not see device memory)."""
     say = on_step or (lambda _: None)
-    results: dict[str, Any] = {"date": time.strftime("%Y-%m-%d"), "cpu_count": os.cpu_count()}
+    results: dict[str, Any] = {"date": time.strftime("%Y-%m-%d"), "cpu_count": os.cpu_count(), "arch": arch}
     say("mpm99 example")
-    mpm99 = run_task("mpm99")
+    mpm99 = run_task("mpm99", arch=arch)
     say("ours at mpm99's size")
-    ours = run_task("ours_forward", n_actions=8)
+    ours = run_task("ours_forward", arch=arch, n_actions=8)
     results["throughput_2d_f32"] = {
         "ours": ours,
         "mpm99": mpm99,
         "ratio_vs_mpm99": ours["particle_updates_per_s"] / mpm99["particle_updates_per_s"],
     }
     say("backward vs forward")
-    grad10 = run_task("gradient", preset="quick", n_actions=10)
+    grad10 = run_task("gradient", arch=arch, preset="quick", n_actions=10)
     results["backward_over_forward"] = grad10["backward_over_forward"]
     results["gradient_quick_10"] = grad10
     say("batched scenes")
-    one = run_task("ours_forward", preset="quick", n_actions=6, batch=1)
-    eight = run_task("ours_forward", preset="quick", n_actions=6, batch=8)
+    one = run_task("ours_forward", arch=arch, preset="quick", n_actions=6, batch=1)
+    eight = run_task("ours_forward", arch=arch, preset="quick", n_actions=6, batch=8)
     results["batch"] = {
         "one": one,
         "eight": eight,
         "batch8_over_batch1_time": eight["seconds_per_action"] / one["seconds_per_action"],
     }
     say("batched gradients")
-    grad_batch8 = run_task("gradient", preset="quick", n_actions=6, batch=8)
-    grad_batch1 = run_task("gradient", preset="quick", n_actions=6, batch=1)
+    grad_batch8 = run_task("gradient", arch=arch, preset="quick", n_actions=6, batch=8)
+    grad_batch1 = run_task("gradient", arch=arch, preset="quick", n_actions=6, batch=1)
     results["batch"]["gradient_batch8_over_batch1_time"] = (
         grad_batch8["gradient_step_s"] / grad_batch1["gradient_step_s"]
     )
     results["batch"]["gradient_one"], results["batch"]["gradient_eight"] = grad_batch1, grad_batch8
     say("checkpointed memory")
-    grad60 = run_task("gradient", preset="quick", n_actions=60)
+    grad60 = run_task("gradient", arch=arch, preset="quick", n_actions=60)
     results["memory"] = {
         "peak_rss_mb_10_actions": grad10["peak_rss_mb"],
         "peak_rss_mb_60_actions": grad60["peak_rss_mb"],
@@ -224,30 +236,34 @@ def run_all(on_step: Callable[[str], None] | None = None, with_3d_grad: bool = F
     }
     say("3D forward")
     results["throughput_3d_f32"] = {
-        p: run_task("ours_forward", dim=3, preset=p, n_actions=3) for p in ("tiny", "quick")
+        p: run_task("ours_forward", arch=arch, dim=3, preset=p, n_actions=3) for p in ("tiny", "quick")
     }
     say("compile times")
     with tempfile.TemporaryDirectory() as cold:
         compile_times = {
-            "2d_forward_cold_s": run_task("compile", cache_dir=cold, dim=2)["seconds"],
-            "2d_forward_warm_s": run_task("compile", cache_dir=cold, dim=2)["seconds"],
-            "2d_backward_cold_s": run_task("compile", cache_dir=cold, dim=2, grad=True)["seconds"],
-            "2d_backward_warm_s": run_task("compile", cache_dir=cold, dim=2, grad=True)["seconds"],
-            "3d_forward_cold_s": run_task("compile", cache_dir=cold, dim=3)["seconds"],
-            "3d_forward_warm_s": run_task("compile", cache_dir=cold, dim=3)["seconds"],
+            "2d_forward_cold_s": run_task("compile", arch=arch, cache_dir=cold, dim=2)["seconds"],
+            "2d_forward_warm_s": run_task("compile", arch=arch, cache_dir=cold, dim=2)["seconds"],
+            "2d_backward_cold_s": run_task("compile", arch=arch, cache_dir=cold, dim=2, grad=True)["seconds"],
+            "2d_backward_warm_s": run_task("compile", arch=arch, cache_dir=cold, dim=2, grad=True)["seconds"],
+            "3d_forward_cold_s": run_task("compile", arch=arch, cache_dir=cold, dim=3)["seconds"],
+            "3d_forward_warm_s": run_task("compile", arch=arch, cache_dir=cold, dim=3)["seconds"],
         }
         if with_3d_grad:
             say("3D backward compile (minutes)")
             compile_times["3d_backward_cold_s"] = run_task(
-                "compile", timeout_s=1800, cache_dir=cold, dim=3, grad=True
+                "compile", arch=arch, timeout_s=1800, cache_dir=cold, dim=3, grad=True
             )["seconds"]
-            compile_times["3d_backward_warm_s"] = run_task("compile", cache_dir=cold, dim=3, grad=True)[
-                "seconds"
-            ]
+            compile_times["3d_backward_warm_s"] = run_task(
+                "compile", arch=arch, cache_dir=cold, dim=3, grad=True
+            )["seconds"]
     results["compile"] = compile_times
     return results
 
 
 if __name__ == "__main__":
     task, args = sys.argv[1], json.loads(sys.argv[2]) if len(sys.argv) > 2 else {}
-    print(json.dumps(TASKS[task](**args)))
+    try:
+        print(json.dumps(TASKS[task](**args)))
+    except NinjaError as e:  # the driver reports the last stderr line: make it the message
+        print(e, file=sys.stderr)
+        sys.exit(2)

@@ -43,10 +43,7 @@ def ensure(arch: str, precision: str) -> Any:
     ti = import_taichi()
     if _settings == (arch, precision):
         return ti  # new fields can be added to a live runtime; earlier simulators stay valid
-    if arch == "cuda":
-        with contextlib.redirect_stdout(sys.stderr):
-            if not ti.lang.misc.is_arch_supported(ti.cuda):
-                raise NinjaError("CUDA was requested but no CUDA device is available here; use --arch cpu")
+    check_arch(arch)
     with contextlib.redirect_stdout(sys.stderr):
         ti.init(
             arch=ti.cuda if arch == "cuda" else ti.cpu,
@@ -58,6 +55,15 @@ def ensure(arch: str, precision: str) -> Any:
     _generation += 1
     _settings = (arch, precision)
     return ti
+
+
+def check_arch(arch: str) -> None:
+    """Refuse CUDA where there is none (Taichi would quietly fall back to the CPU)."""
+    if arch == "cuda":
+        ti = import_taichi()
+        with contextlib.redirect_stdout(sys.stderr):
+            if not ti.lang.misc.is_arch_supported(ti.cuda):
+                raise NinjaError("CUDA was requested but no CUDA device is available here; use --arch cpu")
 
 
 def generation() -> int:
