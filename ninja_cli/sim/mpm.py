@@ -383,7 +383,7 @@ def _make_class(ti: Any) -> type:
                 self.F[dst, p] = self.F[src, p]
 
         @ti.kernel
-        def _read(
+        def _transfer(
             self,
             f: ti.i32,
             n: ti.i32,
@@ -395,38 +395,25 @@ def _make_class(ti: Any) -> type:
             v: ti.types.ndarray(),
             C: ti.types.ndarray(),
             F: ti.types.ndarray(),
+            to_fields: ti.template(),
         ):
+            """Frame f of (X, V, Cf, Ff) ↔ numpy arrays (x, v, C, F), in one launch."""
             ti.loop_config(serialize=self.serial)
             for p in range(n):
                 for i in ti.static(range(self.dim)):
-                    x[p, i] = X[f, p][i]
-                    v[p, i] = V[f, p][i]
+                    if ti.static(to_fields):
+                        X[f, p][i] = x[p, i]
+                        V[f, p][i] = v[p, i]
+                    else:
+                        x[p, i] = X[f, p][i]
+                        v[p, i] = V[f, p][i]
                     for j in ti.static(range(self.dim)):
-                        C[p, i, j] = Cf[f, p][i, j]
-                        F[p, i, j] = Ff[f, p][i, j]
-
-        @ti.kernel
-        def _write(
-            self,
-            f: ti.i32,
-            n: ti.i32,
-            X: ti.template(),
-            V: ti.template(),
-            Cf: ti.template(),
-            Ff: ti.template(),
-            x: ti.types.ndarray(),
-            v: ti.types.ndarray(),
-            C: ti.types.ndarray(),
-            F: ti.types.ndarray(),
-        ):
-            ti.loop_config(serialize=self.serial)
-            for p in range(n):
-                for i in ti.static(range(self.dim)):
-                    X[f, p][i] = x[p, i]
-                    V[f, p][i] = v[p, i]
-                    for j in ti.static(range(self.dim)):
-                        Cf[f, p][i, j] = C[p, i, j]
-                        Ff[f, p][i, j] = F[p, i, j]
+                        if ti.static(to_fields):
+                            Cf[f, p][i, j] = C[p, i, j]
+                            Ff[f, p][i, j] = F[p, i, j]
+                        else:
+                            C[p, i, j] = Cf[f, p][i, j]
+                            F[p, i, j] = Ff[f, p][i, j]
 
         def _state_fields(self, grad: bool) -> tuple:
             fields = (self.x, self.v, self.C, self.F)
@@ -434,10 +421,10 @@ def _make_class(ti: Any) -> type:
 
         def read_state(self, f: int, n: int, *out: np.ndarray, grad: bool = False) -> None:
             """Copy frame f's (x, v, C, F), or their gradients, into numpy arrays."""
-            self._read(f, n, *self._state_fields(grad), *out)
+            self._transfer(f, n, *self._state_fields(grad), *out, False)
 
         def write_state(self, f: int, n: int, *state: np.ndarray, grad: bool = False) -> None:
-            self._write(f, n, *self._state_fields(grad), *state)
+            self._transfer(f, n, *self._state_fields(grad), *state, True)
 
         @ti.kernel
         def material_update(
