@@ -333,7 +333,8 @@ def _make_class(ti: Any) -> type:
         def substep_ad(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32):
             """The substep from the stored SVD on, for Taichi to differentiate: never launched
             forward (the fused kernel stored its values), only its `.grad`, which runs the three
-            loops' adjoints in reverse order in one launch."""
+            loops' adjoints in reverse order in one launch. Its loops repeat the fused kernel's
+            on purpose: Taichi's autodiff refuses loops that come from an inlined func."""
             ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.p2g_particle(f, p, self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p], True)
