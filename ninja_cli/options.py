@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, TypeVar
 
 import typer
 
+from ninja_cli.errors import ConfigError
 from ninja_cli.store import Store
+
+C = TypeVar("C")
 
 DataDir = Annotated[
     Path | None,
@@ -23,3 +27,11 @@ JsonOut = Annotated[bool, typer.Option("--json", help="Print machine-readable JS
 
 def open_store(data_dir: Path | None) -> Store:
     return Store(data_dir if data_dir is not None else Path("data"))
+
+
+def replace_checked(config: C, **changes: object) -> C:
+    """`dataclasses.replace` of the options given (None = keep), range errors as user errors."""
+    try:
+        return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+    except ValueError as e:
+        raise ConfigError(str(e)) from None

@@ -9,6 +9,7 @@ one `demos` version each (the paper's Table II ablation).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable
@@ -22,7 +23,9 @@ from ninja_cli.errors import NinjaError
 from ninja_cli.executors import Executor, run_jobs
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.sim.config import SimConfig, sim_preset
-from ninja_cli.store import Store, writer
+from ninja_cli.store import Dataset, Store, writer
+from ninja_cli.store.attrs import json_safe
+from ninja_cli.store.refs import Ref
 from ninja_cli.store.runs import RunDir
 from ninja_cli.trajopt import TrajOptConfig, run_job
 
@@ -188,6 +191,48 @@ def run_one(
         failures=failures,
         seconds=time.perf_counter() - t0,
     )
+
+
+def _identity(params: dict) -> dict:
+    """What makes two demos versions the same work: everything but how it was scheduled."""
+
+    def unbatched(sim: dict | None) -> dict | None:
+        return None if sim is None else {k: v for k, v in sim.items() if k != "batch"}
+
+    return {
+        "traj": params["traj"],
+        "sim": unbatched(params["sim"]),
+        "eval_sim": unbatched(params["eval_sim"]),
+    }
+
+
+def find_existing(
+    store: Store, cores: Dataset, traj: TrajOptConfig, sim: SimConfig, eval_sim: SimConfig | None
+) -> Dataset | None:
+    """A committed demos version of these cores with these optimizer and simulator settings
+    (whatever executor, workers or batch made it), so a pipeline can skip optimize-demos."""
+    sim = dataclasses.replace(sim, max_actions=max(sim.max_actions, traj.n_actions))
+    if eval_sim is not None:
+        eval_sim = dataclasses.replace(eval_sim, max_actions=max(eval_sim.max_actions, traj.n_actions))
+    want = json.loads(
+        json.dumps(
+            json_safe(
+                _identity(
+                    {
+                        "traj": to_params(traj),
+                        "sim": to_params(sim),
+                        "eval_sim": to_params(eval_sim) if eval_sim is not None else None,
+                    }
+                )
+            )
+        )
+    )
+    for version in reversed(store.versions("demos")):
+        ds = store.open(Ref("demos", version=version))
+        attrs = ds.attrs
+        if attrs["parents"] == [cores.as_parent()] and _identity(attrs["params"]) == want:
+            return ds
+    return None
 
 
 def run(

@@ -97,7 +97,50 @@ DEMOS = Schema(
     description="optimized expert cutting trajectories, one per train core",
 )
 
-SCHEMAS: dict[str, Schema] = {s.kind: s for s in (CORES, DEMOS)}
+POLICY_DATA = Schema(
+    kind="policy-data",
+    version=1,
+    arrays={
+        # one training tuple per row; images are rendered from these at training time
+        "data/core_index": ArraySpec("int64", 1),  # (N,) index into the parent cores dataset
+        "data/demo": ArraySpec("int64", 1),  # (N,) episode of the parent demos dataset
+        "data/step": ArraySpec("int64", 1),  # (N,) step t of that demo
+        "data/iteration": ArraySpec("int64", 1),  # (N,) optimizer iteration the path came from
+        "data/tolerance": ArraySpec("float64", 1),  # (N,) τ, scene units
+        "data/pose": ArraySpec("float64", 2),  # (N, 3) s*: the (perturbed) current pose
+        "data/action": ArraySpec("float64", 2),  # (N, 2) label (θ_k, θ_v) taking s* to the next pose
+        "data/next_pose": ArraySpec("float64", 2),  # (N, 3) ŝ_{t+1}: the shifted expert pose
+    },
+    attrs=("kind", "augmentation", "scene", "image"),
+    regenerate="roboninja augment-tolerance",
+    description="tolerance-augmented (τ, s*, a, ŝ) tuples for training a cutting policy",
+)
+
+# Models: one array per tensor under weights/ (names as in the network's state_dict), the
+# architecture in attributes. Which tensors exist depends on the architecture, so the reader
+# checks them against attrs["tensors"] when it rebuilds the network.
+ESTIMATOR = Schema(
+    kind="estimator",
+    version=1,
+    arrays={
+        "history/train_loss": ArraySpec("float64", 1),  # (epochs,)
+        "prior/p_core": ArraySpec("float32", 2),  # (R, R) mean train mask: the estimate with no contact
+    },
+    attrs=("architecture", "tensors", "training", "image", "metrics", "extra_cores"),
+    regenerate="roboninja train-estimator",
+    description="U-Net state estimator: collision map → core mask",
+)
+
+POLICY = Schema(
+    kind="policy",
+    version=1,
+    arrays={"history/train_loss": ArraySpec("float64", 1), "history/val_loss": ArraySpec("float64", 1)},
+    attrs=("architecture", "tensors", "training", "image", "kind", "validation"),
+    regenerate="roboninja train-policy",
+    description="cutting policy: [distance, knife, tolerance] images → (θ_k, θ_v)",
+)
+
+SCHEMAS: dict[str, Schema] = {s.kind: s for s in (CORES, DEMOS, POLICY_DATA, ESTIMATOR, POLICY)}
 
 
 def schema_for(kind: str) -> Schema:

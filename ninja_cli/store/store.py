@@ -135,3 +135,29 @@ def open_version_group(path: Path, kind: str, where: str) -> zarr.Group:
         raise SchemaError(f"{where} ({path}): unreadable zarr metadata ({type(e).__name__}: {e})") from e
     validate_group(group, kind, where)
     return group
+
+
+def find_matching(
+    store: Store, kind: str, stage: str, params: dict[str, Any], parents: list[Dataset]
+) -> Dataset | None:
+    """The newest committed version of `kind` that `stage` made from these parents with these
+    parameters (compared as stored JSON), or None: how a pipeline skips work already done."""
+    from ninja_cli.store.attrs import json_safe
+
+    want_params = json.loads(json.dumps(json_safe(params)))
+    want_parents = [p.as_parent() for p in parents]
+    if not store.root.is_dir():
+        return None
+    for version in reversed(store.versions(kind)):
+        try:
+            ds = store.open(Ref(kind, version=version))
+        except (SchemaError, RefError):
+            continue
+        attrs = ds.attrs
+        if (
+            attrs.get("stage") == stage
+            and attrs.get("params") == want_params
+            and attrs.get("parents") == want_parents
+        ):
+            return ds
+    return None

@@ -1,0 +1,1 @@
+"""Running cutting policies: kinematic rollouts now; the closed-loop executor builds on them."""

@@ -1,0 +1,163 @@
+"""State estimation (paper §III-B): training data, metrics and inference around the U-Net.
+
+Training samples are synthesized in memory: a core, k ∈ [0, 9] points drawn without
+replacement from the part of its contour a knife can touch (`images.touchable_points`), their
+collision map as input and the core mask as target. Metrics are measured on the core region
+(not on free space): IoU at the paper's S_thr, and how far the estimated front of the core is
+from the true one, row by row over the block's height, in millimetres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+import torch
+from torch import nn
+
+from ninja_cli import images
+from ninja_cli.config import ImageConfig, SceneConfig
+from ninja_cli.geometry.raster import pixel_centres
+from ninja_cli.nets.training import autocast
+
+MAX_POINTS = 9  # k ∈ [0, 9] collision points per sample (the paper's range)
+POINTS_PER_CORE = 256  # touchable contour points kept per core to draw from
+METRIC_KS = (0, 3, 5, 9)
+
+
+@dataclass
+class CorePool:
+    """Masks (n, R, R) and touchable contour points (n, P, 2) of the cores to learn from."""
+
+    masks: torch.Tensor
+    points: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.masks.shape[0]
+
+
+def core_mask(contour: np.ndarray, image: ImageConfig) -> np.ndarray:
+    """1 inside the core at each pixel centre (as `geometry.raster.rasterize`, without the SDF)."""
+    x, y = pixel_centres(image)
+    return shapely.contains_xy(shapely.Polygon(contour), x, y).astype(np.uint8)
+
+
+def build_pool(contours: list[np.ndarray], masks: list[np.ndarray], scene: SceneConfig) -> CorePool:
+    return CorePool(
+        torch.as_tensor(np.stack(masks), dtype=torch.float32),
+        torch.as_tensor(
+            np.stack([images.touchable_points(c, scene, POINTS_PER_CORE) for c in contours]),
+            dtype=torch.float32,
+        ),
+    )
+
+
+def sample_points(
+    pool: CorePool, core: torch.Tensor, k: torch.Tensor, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, MAX_POINTS, 2) collision points of cores `core` (B,), the first k (B,) of them valid."""
+    pick = torch.rand(len(core), POINTS_PER_CORE, generator=generator).argsort(1)[:, :MAX_POINTS]
+    points = pool.points[core[:, None], pick]
+    valid = torch.arange(MAX_POINTS)[None] < k[:, None]
+    return points, valid
+
+
+def batch_maker(pool: CorePool, image: ImageConfig):
+    """`make_batch(generator, size)` → (collision maps (B, 1, R, R), core masks (B, 1, R, R))."""
+
+    def make_batch(generator: torch.Generator, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        core = torch.randint(len(pool), (size,), generator=generator)
+        k = torch.randint(MAX_POINTS + 1, (size,), generator=generator)
+        points, valid = sample_points(pool, core, k, generator)
+        return images.collision_maps(points, valid, image)[:, None], pool.masks[core][:, None]
+
+    return make_batch
+
+
+def bce_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return nn.functional.binary_cross_entropy_with_logits(logits, target)
+
+
+class Estimator:
+    """A trained U-Net and the image window it reads: collision maps in, P(core) out."""
+
+    def __init__(self, net: nn.Module, image: ImageConfig, device: torch.device | str = "cpu") -> None:
+        self.net = net.eval().to(device)
+        self.image = image
+        self.device = torch.device(device)
+        self.bf16 = True
+
+    @torch.inference_mode()
+    def probability(self, maps: torch.Tensor) -> torch.Tensor:
+        """(B, R, R) collision maps → (B, R, R) P(core), float32."""
+        x = maps[:, None].to(self.device).contiguous(memory_format=torch.channels_last)
+        with autocast(self.device, self.bf16):
+            logits = self.net(x)
+        return torch.sigmoid(logits.float())[:, 0]
+
+    def estimate(self, points: np.ndarray, threshold: float = images.CORE_THRESHOLD) -> np.ndarray:
+        """The estimated core mask (R, R) bool from collision points (k, 2) in scene units."""
+        maps = torch.as_tensor(images.collision_map(points, self.image))[None]
+        p = self.probability(maps)[0].cpu().numpy()
+        return images.core_from_probability(p, threshold)
+
+
+def iou(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Core-region IoU per sample of (B, R, R) boolean masks; 1 when both are empty."""
+    inter = np.logical_and(pred, true).sum((1, 2))
+    union = np.logical_or(pred, true).sum((1, 2))
+    return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+
+
+def front_error(pred: np.ndarray, true: np.ndarray, image: ImageConfig, scene: SceneConfig) -> np.ndarray:
+    """Mean |x_front(pred) − x_front(true)| per sample over the image rows inside the block's
+    height, scene units. A row's front is its leftmost core pixel's centre; a row without core
+    has its front at the block's back face (the knife may cut all the way through there)."""
+    x, y = pixel_centres(image)
+    rows = (y[:, 0] >= scene.meat_lower[1]) & (y[:, 0] <= scene.meat_upper[1])
+    xs = x[0]
+
+    def front(masks: np.ndarray) -> np.ndarray:
+        m = masks[:, rows]
+        first = np.where(m.any(-1), xs[np.argmax(m, -1)], scene.meat_upper[0])
+        return first
+
+    return np.abs(front(pred) - front(true)).mean(1)
+
+
+def evaluate(
+    estimator: Estimator,
+    pool: CorePool,
+    scene: SceneConfig,
+    *,
+    prior: torch.Tensor | None = None,
+    ks: tuple[int, ...] = METRIC_KS,
+    draws: int = 8,
+    seed: int = 0,
+    threshold: float = images.CORE_THRESHOLD,
+) -> dict[str, dict[str, float]]:
+    """{"iou": {k: …}, "front_error_mm": {k: …}} over every core × `draws` draws of k points.
+
+    With `prior` (a P(core) image) the estimate ignores the points: what one knows with no
+    collision at all, the bar an estimator must clear.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    mm = 1000.0 * scene.meters_per_unit
+    out: dict[str, dict[str, float]] = {"iou": {}, "front_error_mm": {}}
+    true = pool.masks.numpy() > 0.5
+    for k in ks:
+        ious, fronts = [], []
+        for _ in range(draws):
+            core = torch.arange(len(pool))
+            points, valid = sample_points(pool, core, torch.full((len(pool),), k), generator)
+            if prior is None:
+                p = estimator.probability(images.collision_maps(points, valid, estimator.image))
+            else:
+                p = prior[None].expand(len(pool), -1, -1)
+            pred = images.core_from_probability(p.cpu().numpy(), threshold)
+            ious.append(iou(pred, true))
+            fronts.append(front_error(pred, true, estimator.image, scene) * mm)
+        out["iou"][str(k)] = float(np.mean(ious))
+        out["front_error_mm"][str(k)] = float(np.mean(fronts))
+    return out

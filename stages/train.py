@@ -1,0 +1,144 @@
+"""`roboninja train`: every stage between cores and deployable models, skipping work already done.
+
+optimize-demos → augment-tolerance (adaptive, non-adaptive) → train-estimator → train-policy
+(adaptive, non-adaptive). A stage whose inputs and parameters match a committed version is
+not run again (like `dvc repro`): its version is reused, so a second identical call does no
+work and an interrupted one picks up where it stopped (each long stage also resumes inside).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+from ninja_cli.augment import AugmentConfig
+from ninja_cli.config import Preset
+from ninja_cli.demos import DemoSet
+from ninja_cli.errors import NinjaError
+from ninja_cli.geometry.coreset import CoreSet
+from stages import augment_tolerance, optimize_demos, train_estimator, train_policy
+
+Progress = Callable[..., None]
+
+
+@dataclass(frozen=True)
+class StageRow:
+    stage: str
+    ref: str
+    reused: bool
+    seconds: float
+    metric: str  # the headline number, as text ("cut 0.864")
+    value: float
+
+
+@dataclass
+class TrainSummary:
+    cores: str
+    stages: list[StageRow] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def estimator(self) -> str:
+        return next(r.ref for r in self.stages if r.stage == "train-estimator")
+
+    @property
+    def policies(self) -> dict[str, str]:
+        return {r.stage.split(" ")[-1]: r.ref for r in self.stages if r.stage.startswith("train-policy")}
+
+
+def augment_preset(preset: Preset, adaptive: bool) -> AugmentConfig:
+    """quick's demos run 60 optimizer iterations, so the original's "last 50" would reach back to
+    iteration 10, far from converged; quick samples the last 10, paper the original's 50."""
+    last = {Preset.tiny: 3, Preset.quick: 10, Preset.paper: 50}[preset]
+    return AugmentConfig(last_iterations=last, adaptive=adaptive)
+
+
+def run(
+    store,
+    cores_ref: str,
+    preset: Preset,
+    demo_settings: optimize_demos.RunSettings,
+    *,
+    device: torch.device,
+    on_step: Progress | None = None,
+) -> TrainSummary:
+    t_all = time.perf_counter()
+    cores_ds = store.open(cores_ref, expect_kind="cores")
+    cores = CoreSet(cores_ds)
+    if not cores.indices("train"):
+        raise NinjaError(
+            f"{cores_ds.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
+        )
+    summary = TrainSummary(cores_ds.ref)
+
+    def stage_progress(name: str, done: int, total: int = 6) -> None:
+        if on_step:
+            on_step("roboninja train", done, total, name)
+
+    stage_progress("optimize-demos", 0)
+    traj, sim, _ = optimize_demos.optimize_preset(preset)
+    eval_sim = optimize_demos.evaluation_preset(preset)
+    t0 = time.perf_counter()
+    demos = optimize_demos.find_existing(store, cores_ds, traj, sim, eval_sim)
+    reused = demos is not None
+    if demos is None:
+        [result] = optimize_demos.run(store, cores_ds.ref, traj, sim, demo_settings, [], on_step, eval_sim)
+        demos = store.open(result.ref)
+    stats = DemoSet(demos).summary()
+    summary.stages.append(
+        StageRow(
+            "optimize-demos",
+            demos.ref,
+            reused,
+            time.perf_counter() - t0,
+            "mean cut",
+            stats["mean_cut_geometric"],
+        )
+    )
+    data_refs = {}
+    for i, adaptive in enumerate((True, False)):
+        name = "adaptive" if adaptive else "non_adaptive"
+        stage_progress(f"augment-tolerance {name}", 1 + i)
+        result = augment_tolerance.run(store, demos.ref, cores_ds.ref, augment_preset(preset, adaptive))
+        data_refs[name] = result.ref
+        summary.stages.append(
+            StageRow(
+                f"augment-tolerance {name}",
+                result.ref,
+                result.reused,
+                result.seconds,
+                "tuples",
+                result.tuples,
+            )
+        )
+    stage_progress("train-estimator", 3)
+    est = train_estimator.run(
+        store, cores_ds.ref, train_estimator.preset_settings(preset), device=device, on_step=on_step
+    )
+    summary.stages.append(
+        StageRow(
+            "train-estimator",
+            est.ref,
+            est.reused,
+            est.seconds,
+            "eval IoU k=5",
+            est.metrics["eval"]["iou"]["5"],
+        )
+        if "eval" in est.metrics
+        else StageRow("train-estimator", est.ref, est.reused, est.seconds, "", float("nan"))
+    )
+    for i, name in enumerate(("adaptive", "non_adaptive")):
+        stage_progress(f"train-policy {name}", 4 + i)
+        pol = train_policy.run(
+            store, data_refs[name], train_policy.preset_settings(preset), device=device, on_step=on_step
+        )
+        free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free", float("nan"))
+        summary.stages.append(
+            StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
+        )
+    stage_progress("done", 6)
+    summary.seconds = time.perf_counter() - t_all
+    return summary

@@ -1,0 +1,181 @@
+"""Stage train-estimator: cores → an `estimator` version (U-Net, collision map → core mask).
+
+Trains on the train split, optionally complemented by `extra_cores` more cores drawn fresh from
+the same generator (the train split's own random streams continued past its last index, so
+they are new cores of the same distribution and never eval or OOD ones). Eval and OOD cores
+are only measured. Checkpoints every epoch in the run area; rerunning resumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from ninja_cli import estimation
+from ninja_cli.config import CoresConfig, ImageConfig, Preset
+from ninja_cli.errors import NinjaError
+from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.geometry.generate import generate_core
+from ninja_cli.geometry.shapes import IN_DISTRIBUTION
+from ninja_cli.models import write_weights
+from ninja_cli.nets.training import TrainConfig, fit
+from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.store import Store, writer
+from ninja_cli.store.runs import RunDir
+from ninja_cli.store.store import find_matching
+
+STAGE = "train-estimator"
+Progress = Callable[..., None]
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    train: TrainConfig
+    extra_cores: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.extra_cores <= 100_000:
+            raise ValueError(f"extra cores must be in [0, 100000], got {self.extra_cores}")
+
+
+def preset_settings(preset: Preset) -> EstimatorSettings:
+    """Epochs × steps × batch per preset; quick is sized for ~3 minutes on a 2-core CPU."""
+    if preset is Preset.tiny:
+        return EstimatorSettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8), extra_cores=4)
+    if preset is Preset.quick:
+        return EstimatorSettings(TrainConfig(epochs=12, steps_per_epoch=100, batch_size=32), extra_cores=1000)
+    return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
+
+
+@dataclass(frozen=True)
+class EstimatorSummary:
+    ref: str
+    seconds: float
+    reused: bool
+    metrics: dict
+
+
+def _extra_pool_cores(cores: CoreSet, n: int) -> list[np.ndarray]:
+    params = cores.dataset.attrs["params"].get("cores")
+    if params is None:
+        raise NinjaError(f"{cores.dataset.ref} was not made by gen-cores; --extra-cores needs its generator")
+    config = CoresConfig(
+        n_train=params["n_train"],
+        n_eval=params["n_eval"],
+        n_ood=params["n_ood"],
+        contour_samples=params["contour_samples"],
+        seed=params["seed"],
+        image=cores.image,
+    )
+    start = config.n_train
+    return [generate_core(config, cores.scene, "train", IN_DISTRIBUTION, start + j).contour for j in range(n)]
+
+
+def build_train_pool(cores: CoreSet, extra: int) -> estimation.CorePool:
+    train = cores.indices("train")
+    contours = [cores.contour(i) for i in train]
+    masks = [cores.mask(i) for i in train]
+    for contour in _extra_pool_cores(cores, extra) if extra else []:
+        contours.append(contour)
+        masks.append(estimation.core_mask(contour, cores.image))
+    return estimation.build_pool(contours, masks, cores.scene)
+
+
+def split_pool(cores: CoreSet, split: str) -> estimation.CorePool | None:
+    idx = cores.indices(split)
+    if not idx:
+        return None
+    return estimation.build_pool([cores.contour(i) for i in idx], [cores.mask(i) for i in idx], cores.scene)
+
+
+def measure(estimator: estimation.Estimator, cores: CoreSet, prior: torch.Tensor) -> dict:
+    """The --json metrics: eval and OOD at k ∈ {0, 3, 5, 9}, and the prior's on the same cores."""
+    metrics: dict = {"prior": {}}
+    for split in ("eval", "ood"):
+        pool = split_pool(cores, split)
+        if pool is None:
+            continue
+        metrics[split] = estimation.evaluate(estimator, pool, cores.scene)
+        metrics["prior"][split] = estimation.evaluate(estimator, pool, cores.scene, prior=prior)
+    return metrics
+
+
+def run(
+    store: Store,
+    cores_ref: str,
+    settings: EstimatorSettings,
+    *,
+    device: torch.device,
+    resume: bool = True,
+    on_step: Progress | None = None,
+) -> EstimatorSummary:
+    t0 = time.perf_counter()
+    cores_ds = store.open(cores_ref, expect_kind="cores")
+    cores = CoreSet(cores_ds)
+    if not cores.indices("train"):
+        raise NinjaError(
+            f"{cores_ds.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
+        )
+    image: ImageConfig = cores.image
+    net_config = UNetConfig(resolution=image.resolution)
+    params = {
+        "training": asdict(settings.train),
+        "extra_cores": settings.extra_cores,
+        "net": asdict(net_config),
+    }
+    existing = find_matching(store, "estimator", STAGE, params, [cores_ds])
+    if existing is not None:
+        return EstimatorSummary(existing.ref, 0.0, True, existing.attrs["metrics"])
+    torch.manual_seed(settings.train.seed)
+    net = UNet(net_config)
+    pool = build_train_pool(cores, settings.extra_cores)
+    run_dir = RunDir(store, STAGE, {"cores": cores_ds.as_parent(), **params})
+    checkpoint = run_dir.path / "checkpoint.pt"
+    if not resume:
+        checkpoint.unlink(missing_ok=True)
+
+    def epoch_done(epoch: int, epochs: int, losses: dict) -> None:
+        if on_step:
+            on_step("estimator epochs", epoch, epochs, f"loss {losses['train']:.4f}")
+
+    history = fit(
+        net,
+        settings.train,
+        estimation.batch_maker(pool, image),
+        estimation.bce_loss,
+        device=device,
+        checkpoint=checkpoint,
+        on_epoch=epoch_done,
+        on_step=(lambda done, total: on_step("estimator steps", done, total)) if on_step else None,
+    )
+    estimator = estimation.Estimator(net, image, device)
+    prior = pool.masks.mean(0)
+    metrics = measure(estimator, cores, prior)
+    with writer(store, "estimator", stage=STAGE, params=params, parents=[cores_ds]) as w:
+        write_weights(w, net.cpu())
+        w.array("history/train_loss", np.asarray(history.train_loss, np.float64))
+        w.array("prior/p_core", prior.numpy().astype(np.float32))
+        w.attrs.update(
+            training=asdict(settings.train),
+            image=asdict(image),
+            metrics=metrics,
+            extra_cores=settings.extra_cores,
+            train_seconds=float(np.sum(history.seconds)),
+        )
+    assert w.dataset is not None
+    run_dir.remove()
+    return EstimatorSummary(w.dataset.ref, time.perf_counter() - t0, False, metrics)
+
+
+def with_overrides(
+    settings: EstimatorSettings, epochs: int | None, extra_cores: int | None
+) -> EstimatorSettings:
+    train = dataclasses.replace(settings.train, epochs=epochs) if epochs is not None else settings.train
+    return dataclasses.replace(
+        settings, train=train, extra_cores=settings.extra_cores if extra_cores is None else extra_cores
+    )

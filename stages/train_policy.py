@@ -1,0 +1,146 @@
+"""Stage train-policy: policy-data (+ its cores) → a `policy` version, then its own validation.
+
+The kind (adaptive or non-adaptive) follows from the data. Whole demos are held out for the
+validation loss curve; after training the policy is rolled out kinematically on the eval
+cores at τ ∈ {0, 0.005, 0.01, 0.015, 0.02} (`policy_learning.validate`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from ninja_cli import policy_learning
+from ninja_cli.config import Preset
+from ninja_cli.errors import NinjaError
+from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.models import image_of, write_weights
+from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.nets.training import TrainConfig, fit
+from ninja_cli.store import Store, writer
+from ninja_cli.store.refs import Ref
+from ninja_cli.store.runs import RunDir
+from ninja_cli.store.store import find_matching
+
+STAGE = "train-policy"
+Progress = Callable[..., None]
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    train: TrainConfig
+    val_fraction: float = 0.1  # share of demos held out for the validation loss
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.val_fraction < 0.5:
+            raise ValueError(f"validation fraction must be in [0, 0.5), got {self.val_fraction}")
+
+
+def preset_settings(preset: Preset) -> PolicySettings:
+    if preset is Preset.tiny:
+        return PolicySettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8))
+    if preset is Preset.quick:
+        return PolicySettings(TrainConfig(epochs=10, steps_per_epoch=150, batch_size=64))
+    return PolicySettings(TrainConfig(epochs=100, steps_per_epoch=1000, batch_size=32))
+
+
+@dataclass(frozen=True)
+class PolicySummary:
+    ref: str
+    seconds: float
+    kind: str
+    reused: bool
+    validation: dict
+
+
+def run(
+    store: Store,
+    data_ref: str,
+    settings: PolicySettings,
+    *,
+    device: torch.device,
+    resume: bool = True,
+    on_step: Progress | None = None,
+) -> PolicySummary:
+    t0 = time.perf_counter()
+    data_ds = store.open(data_ref, expect_kind="policy-data")
+    parent = next((p for p in data_ds.attrs["parents"] if p["kind"] == "cores"), None)
+    if parent is None:
+        raise NinjaError(
+            f"{data_ds.ref} records no cores parent; regenerate it with `roboninja augment-tolerance`"
+        )
+    cores_ds = store.open(Ref("cores", version=parent["version"]))
+    if cores_ds.content_hash != parent["hash"]:
+        raise NinjaError(f"{cores_ds.ref} changed since {data_ds.ref} was made from it")
+    cores = CoreSet(cores_ds)
+    image = image_of(data_ds.attrs)
+    kind = data_ds.attrs["kind"]
+    net_config = PolicyNetConfig(resolution=image.resolution)
+    params = {
+        "training": asdict(settings.train),
+        "val_fraction": settings.val_fraction,
+        "net": asdict(net_config),
+    }
+    existing = find_matching(store, "policy", STAGE, params, [data_ds])
+    if existing is not None:
+        return PolicySummary(existing.ref, 0.0, kind, True, existing.attrs["validation"])
+    data = policy_learning.PolicyData.load(data_ds.group, cores)
+    train_rows, val_rows = data.split(settings.val_fraction)
+    torch.manual_seed(settings.train.seed)
+    net = PolicyNet(net_config)
+    run_dir = RunDir(store, STAGE, {"data": data_ds.as_parent(), **params})
+    checkpoint = run_dir.path / "checkpoint.pt"
+    if not resume:
+        checkpoint.unlink(missing_ok=True)
+
+    def epoch_done(epoch: int, epochs: int, losses: dict) -> None:
+        if on_step:
+            info = f"loss {losses['train']:.4f}" + (f" val {losses['val']:.4f}" if "val" in losses else "")
+            on_step(f"{kind} policy epochs", epoch, epochs, info)
+
+    history = fit(
+        net,
+        settings.train,
+        policy_learning.batch_maker(data, train_rows, image),
+        policy_learning.mse_loss,
+        device=device,
+        checkpoint=checkpoint,
+        validate=(
+            (lambda n: policy_learning.validation_loss(n, data, val_rows, image, device))
+            if len(val_rows)
+            else None
+        ),
+        on_epoch=epoch_done,
+        on_step=(lambda done, total: on_step(f"{kind} policy steps", done, total)) if on_step else None,
+    )
+    policy = policy_learning.CuttingPolicy(net, image, device)
+    validation = {
+        split: policy_learning.validate(policy, cores, cores.indices(split), cores.scene)
+        for split in ("eval", "ood")
+        if cores.indices(split)
+    }
+    with writer(store, "policy", stage=STAGE, params=params, parents=[data_ds]) as w:
+        write_weights(w, net.cpu())
+        w.array("history/train_loss", np.asarray(history.train_loss, np.float64))
+        w.array("history/val_loss", np.asarray(history.val_loss, np.float64))
+        w.attrs.update(
+            training=asdict(settings.train),
+            image=data_ds.attrs["image"],
+            kind=kind,
+            validation=validation,
+            train_seconds=float(np.sum(history.seconds)),
+        )
+    assert w.dataset is not None
+    run_dir.remove()
+    return PolicySummary(w.dataset.ref, time.perf_counter() - t0, kind, False, validation)
+
+
+def with_overrides(settings: PolicySettings, epochs: int | None) -> PolicySettings:
+    if epochs is None:
+        return settings
+    return dataclasses.replace(settings, train=dataclasses.replace(settings.train, epochs=epochs))
