@@ -2,12 +2,12 @@
 
 Workers only compute and return results; the driver persists each finished job at once, so
 there is one writer whatever runs the jobs, and a Ray cluster needs no shared filesystem.
-Taichi is initialised inside each worker (spawned, never forked, so no runtime is inherited).
+Taichi is initialised inside each worker (spawned, never forked, so no runtime is inherited),
+and local workers die with the driver (`ninja_cli.workers`).
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import socket
 from collections.abc import Callable, Iterator
@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ninja_cli.errors import NinjaError
+from ninja_cli.workers import spawn_manager, spawn_pool
 
 
 class Executor(str, Enum):
@@ -54,8 +55,7 @@ def run_jobs(
         for job in jobs:
             yield job, fn(**job, progress=_Direct(report))
         return
-    ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager, ctx.Pool(processes=min(workers, len(jobs))) as pool:
+    with spawn_manager() as manager, spawn_pool(min(workers, len(jobs))) as pool:
         queue = manager.Queue()
         pending = [(job, pool.apply_async(fn, kwds={**job, "progress": queue})) for job in jobs]
         while pending:
@@ -71,9 +71,11 @@ def run_jobs(
 
 
 def _use_token_auth_if_available() -> None:
-    """`ray start` (Ray ≥ 2.5x) turns on token authentication and stores the token in
-    ~/.ray/auth_token, but a client only sends it with RAY_AUTH_MODE=token; without, connecting
-    fails with a bare "Failed to connect". Clusters without authentication accept it too."""
+    """Send the cluster's token when this machine has one (RAY_AUTH_TOKEN, the file
+    RAY_AUTH_TOKEN_PATH names, or ~/.ray/auth_token). Ray 2.61 sends it by default; releases
+    whose default mode is "disabled" only with RAY_AUTH_MODE=token, and otherwise fail with a
+    bare "Failed to connect". A mode the user set is kept: a cluster started with
+    RAY_AUTH_MODE=disabled rejects clients that send a token."""
     if "RAY_AUTH_MODE" in os.environ:
         return
     token_file = Path(os.environ.get("RAY_AUTH_TOKEN_PATH", Path.home() / ".ray" / "auth_token"))

@@ -8,10 +8,8 @@ of arrays rather than thousands of tiny ones.
 from __future__ import annotations
 
 import itertools
-import multiprocessing
 import os
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -24,6 +22,7 @@ from ninja_cli.geometry.raster import rasterize
 from ninja_cli.geometry.shapes import CATEGORIES, MAX_PARAMS, PARAM_NAMES
 from ninja_cli.store.commit import DatasetWriter
 from ninja_cli.store.store import Dataset
+from ninja_cli.workers import spawn_process_pool
 
 SPLITS = ("train", "eval", "ood", "custom")
 
@@ -59,7 +58,7 @@ def _rasterize_all(cores: list[Core], image: ImageConfig) -> Iterator[tuple[np.n
     if workers == 1 or len(cores) * image.resolution**2 < 64 * 128**2:
         yield from (rasterize(c, image) for c in contours)
         return
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with spawn_process_pool(workers) as pool:
         yield from pool.map(rasterize, contours, itertools.repeat(image), chunksize=4)
 
 
