@@ -67,8 +67,9 @@ def _kill_once_workers_compute(cmd: list[str], busy_workers: int, tmp_path: Path
     """Start `cmd` in its own session, SIGKILL only its main process once `busy_workers`
     spawned workers compute, and require the whole session to be gone within seconds."""
     log = tmp_path / "stderr.txt"
+    env = {**os.environ, "TMPDIR": str(tmp_path)}  # a killed stage leaves multiprocessing's pymp-* dir
     with log.open("wb") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env, start_new_session=True)
     try:
         deadline = time.monotonic() + 40
         while True:
