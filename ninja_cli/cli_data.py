@@ -161,3 +161,44 @@ def lineage_cmd(
     tree = Tree(f"[bold]{root['ref']}[/bold] [dim]{root['hash'][:12]}[/dim] ({root['stage']})")
     _tree(root, tree)
     out.print(tree)
+
+
+@app.command("export")
+def export_cmd(
+    ref: Annotated[str, typer.Argument(help="An estimator or policy version.")],
+    folder: Annotated[Path, typer.Argument(help="Folder to write model.safetensors and config.json into.")],
+    data_dir: DataDir = None,
+    json_out: JsonOut = False,
+) -> None:
+    """Write a model as `model.safetensors` + `config.json` (the layout LeRobot users share).
+
+    Example: roboninja data export policy@latest my_policy/
+    """
+    from ninja_cli.models import export
+
+    with user_errors():
+        written = export(open_store(data_dir).open(ref), folder)
+    if json_out:
+        emit_json({"ref": ref, "files": [str(p) for p in written]})
+    else:
+        out.print(f"wrote {', '.join(str(p) for p in written)}")
+
+
+@app.command("import")
+def import_cmd(
+    folder: Annotated[Path, typer.Argument(help="A folder written by `roboninja data export`.")],
+    data_dir: DataDir = None,
+    json_out: JsonOut = False,
+) -> None:
+    """Commit an exported model (`model.safetensors` + `config.json`) as a new version.
+
+    Example: roboninja data import my_policy/
+    """
+    from stages import import_model
+
+    with user_errors():
+        ds = import_model.run(open_store(data_dir), folder)
+    if json_out:
+        emit_json({"ref": ds.ref, "content_hash": ds.content_hash})
+    else:
+        out.print(f"imported [bold]{ds.ref}[/bold] from {folder}")

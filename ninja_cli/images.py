@@ -46,6 +46,7 @@ __all__ = [
     "pixel_size",
     "pixel_to_world",
     "policy_input",
+    "policy_state",
     "tolerance_images",
     "touchable_points",
     "world_to_pixel",
@@ -115,6 +116,22 @@ def policy_input(
     return torch.stack([distance, knife, tol], 1)
 
 
+def policy_state(poses: torch.Tensor, tolerance: torch.Tensor, scene: SceneConfig) -> torch.Tensor:
+    """(B, 4) the knife pose and τ as numbers of order 1: x and y relative to the block's centre
+    in block heights, θ in radians, τ / TOLERANCE_RANGE."""
+    (x0, y0), (x1, y1) = scene.meat_lower, scene.meat_upper
+    height = y1 - y0
+    return torch.stack(
+        [
+            (poses[:, 0] - (x0 + x1) / 2) / height,
+            (poses[:, 1] - (y0 + y1) / 2) / height,
+            poses[:, 2],
+            tolerance / TOLERANCE_RANGE,
+        ],
+        1,
+    ).float()
+
+
 def collision_map(points: np.ndarray, image: ImageConfig) -> np.ndarray:
     """(R, R) float32: 1 at the pixel of every collision point (scene units) inside the window."""
     out = np.zeros((image.resolution, image.resolution), np.float32)
@@ -129,9 +146,10 @@ def collision_map(points: np.ndarray, image: ImageConfig) -> np.ndarray:
 def collision_maps(points: torch.Tensor, valid: torch.Tensor, image: ImageConfig) -> torch.Tensor:
     """(B, R, R) collision maps from points (B, K, 2) in scene units; `valid` (B, K) says which count."""
     r = image.resolution
-    h = pixel_size(image)
-    col = torch.floor((points[..., 0] - image.x_range[0]) / h).long()
-    row = torch.floor((image.y_range[1] - points[..., 1]) / h).long()
+    (x0, x1), (y0, y1) = image.x_range, image.y_range
+    xy = points.double()  # the same arithmetic as `world_to_pixel`, so the same pixels
+    col = torch.floor((xy[..., 0] - x0) / (x1 - x0) * r).long()
+    row = torch.floor((y1 - xy[..., 1]) / (y1 - y0) * r).long()
     keep = valid & (row >= 0) & (row < r) & (col >= 0) & (col < r)
     batch = torch.arange(points.shape[0], device=points.device)[:, None].expand_as(row)
     out = torch.zeros(points.shape[0], r * r, device=points.device)

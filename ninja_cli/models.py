@@ -98,6 +98,16 @@ def image_of(ds_attrs: dict[str, Any]) -> ImageConfig:
     return ImageConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ds_attrs["image"].items()})
 
 
+def check_same_resolution(a: ImageConfig, b: ImageConfig, a_name: str, b_name: str) -> None:
+    """An estimator's masks feed the policy's distance image: both must use one image window."""
+    if a != b:
+        raise NinjaError(
+            f"{a_name} works on {a.resolution} px images of x∈{list(a.x_range)}, y∈{list(a.y_range)}, "
+            f"but {b_name} on {b.resolution} px of x∈{list(b.x_range)}, y∈{list(b.y_range)}; "
+            "use models trained on cores of one resolution"
+        )
+
+
 def export(ds: Dataset, folder: Path) -> list[Path]:
     """Write `model.safetensors` + `config.json` for a model version; returns the two paths."""
     from safetensors.torch import save_file
@@ -110,16 +120,7 @@ def export(ds: Dataset, folder: Path) -> list[Path]:
         raise NinjaError(f"cannot create {folder}: {e.strerror}") from None
     weights = folder / WEIGHTS_FILE
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(weights))
-    keep = (
-        "architecture",
-        "image",
-        "training",
-        "kind",
-        "metrics",
-        "validation",
-        "extra_cores",
-        "normalization",
-    )
+    keep = ("architecture", "image", "scene", "training", "kind", "metrics", "validation", "extra_cores")
     config = {
         "type": ds.kind,
         "roboninja_version": __version__,

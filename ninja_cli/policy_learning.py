@@ -17,7 +17,7 @@ from ninja_cli import images
 from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.control import kinematic
 from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.nets.training import autocast
+from ninja_cli.nets.training import autocast, to_device
 from ninja_cli.objectives import geometric_cut_ratio
 
 VALIDATION_TOLERANCES = (0.0, 0.005, 0.01, 0.015, 0.02)
@@ -59,15 +59,32 @@ class PolicyData:
         held = np.isin(self.demo, demos[len(demos) - n_val :]) if n_val else np.zeros(len(self.demo), bool)
         return torch.as_tensor(np.flatnonzero(~held)), torch.as_tensor(np.flatnonzero(held))
 
-    def inputs(self, rows: torch.Tensor, image: ImageConfig) -> tuple[torch.Tensor, torch.Tensor]:
-        x = images.policy_input(self.distance[self.slot[rows]], self.pose[rows], self.tolerance[rows], image)
+    def inputs(
+        self, rows: torch.Tensor, image: ImageConfig, scene: SceneConfig
+    ) -> tuple[tuple[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """((images, state), label actions) of tuples `rows`."""
+        x = observe(self.distance[self.slot[rows]], self.pose[rows], self.tolerance[rows], image, scene)
         return x, self.action[rows]
 
 
-def batch_maker(data: PolicyData, rows: torch.Tensor, image: ImageConfig):
-    def make_batch(generator: torch.Generator, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+def observe(
+    distance: torch.Tensor,
+    poses: torch.Tensor,
+    tolerance: torch.Tensor,
+    image: ImageConfig,
+    scene: SceneConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The policy's inputs: (B, 3, R, R) images and the (B, 4) state vector."""
+    return (
+        images.policy_input(distance.float(), poses.float(), tolerance.float(), image),
+        images.policy_state(poses.float(), tolerance.float(), scene),
+    )
+
+
+def batch_maker(data: PolicyData, rows: torch.Tensor, image: ImageConfig, scene: SceneConfig):
+    def make_batch(generator: torch.Generator, size: int):
         pick = rows[torch.randint(len(rows), (size,), generator=generator)]
-        return data.inputs(pick, image)
+        return data.inputs(pick, image, scene)
 
     return make_batch
 
@@ -77,14 +94,14 @@ def mse_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def validation_loss(
-    net: nn.Module, data: PolicyData, rows: torch.Tensor, image: ImageConfig, device
+    net: nn.Module, data: PolicyData, rows: torch.Tensor, image: ImageConfig, scene: SceneConfig, device
 ) -> float:
     """Mean MSE over held-out rows, in fixed batches (no randomness)."""
     total = 0.0
     for start in range(0, len(rows), 512):
-        x, y = data.inputs(rows[start : start + 512], image)
+        x, y = data.inputs(rows[start : start + 512], image, scene)
         with autocast(device, True):
-            pred = net(x.to(device).contiguous(memory_format=torch.channels_last))
+            pred = net(*to_device(x, device, torch.channels_last))
         total += float(nn.functional.mse_loss(pred.float().cpu(), y, reduction="sum")) / 2
     return total / max(1, len(rows))
 
@@ -92,19 +109,21 @@ def validation_loss(
 class CuttingPolicy:
     """A trained policy network and its image window: observation parts in, (θ_k, θ_v) out."""
 
-    def __init__(self, net: nn.Module, image: ImageConfig, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self, net: nn.Module, image: ImageConfig, scene: SceneConfig, device: torch.device | str = "cpu"
+    ) -> None:
         self.net = net.eval().to(device)
         self.image = image
+        self.scene = scene
         self.device = torch.device(device)
         self.bf16 = True
 
     @torch.inference_mode()
     def act(self, distance: torch.Tensor, poses: torch.Tensor, tolerance: torch.Tensor) -> torch.Tensor:
         """(B, R, R) distance images, (B, 3) poses, (B,) τ → (B, 2) actions, radians (float32)."""
-        x = images.policy_input(distance.float(), poses.float(), tolerance.float(), self.image)
-        x = x.to(self.device).contiguous(memory_format=torch.channels_last)
+        x = observe(distance, poses, tolerance, self.image, self.scene)
         with autocast(self.device, self.bf16):
-            out = self.net(x)
+            out = self.net(*to_device(x, self.device, torch.channels_last))
         return out.float().cpu()
 
 

@@ -19,6 +19,7 @@ from ninja_cli.config import Preset
 from ninja_cli.demos import DemoSet
 from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.models import check_same_resolution, image_of
 from stages import augment_tolerance, optimize_demos, train_estimator, train_policy
 
 Progress = Callable[..., None]
@@ -63,14 +64,22 @@ def run(
     demo_settings: optimize_demos.RunSettings,
     *,
     device: torch.device,
+    estimator_ref: str | None = None,
     on_step: Progress | None = None,
 ) -> TrainSummary:
+    """`estimator_ref`: use this estimator instead of training one (it must read the cores'
+    image size, which is also the policies')."""
     t_all = time.perf_counter()
     cores_ds = store.open(cores_ref, expect_kind="cores")
     cores = CoreSet(cores_ds)
     if not cores.indices("train"):
         raise NinjaError(
             f"{cores_ds.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
+        )
+    given = store.open(estimator_ref, expect_kind="estimator") if estimator_ref else None
+    if given is not None:
+        check_same_resolution(
+            image_of(given.attrs), cores.image, given.ref, f"the policies of {cores_ds.ref}"
         )
     summary = TrainSummary(cores_ds.ref)
 
@@ -115,9 +124,12 @@ def run(
             )
         )
     stage_progress("train-estimator", 3)
-    est = train_estimator.run(
-        store, cores_ds.ref, train_estimator.preset_settings(preset), device=device, on_step=on_step
-    )
+    if given is not None:
+        est = train_estimator.EstimatorSummary(given.ref, 0.0, True, given.attrs["metrics"])
+    else:
+        est = train_estimator.run(
+            store, cores_ds.ref, train_estimator.preset_settings(preset), device=device, on_step=on_step
+        )
     summary.stages.append(
         StageRow(
             "train-estimator",

@@ -166,6 +166,7 @@ def run(
             metrics=metrics,
             extra_cores=settings.extra_cores,
             train_seconds=float(np.sum(history.seconds)),
+            resumed_from_epoch=history.resumed_from_epoch,
         )
     assert w.dataset is not None
     run_dir.remove()

@@ -45,7 +45,7 @@ def preset_settings(preset: Preset) -> PolicySettings:
     if preset is Preset.tiny:
         return PolicySettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8))
     if preset is Preset.quick:
-        return PolicySettings(TrainConfig(epochs=10, steps_per_epoch=150, batch_size=64))
+        return PolicySettings(TrainConfig(epochs=12, steps_per_epoch=200, batch_size=64))
     return PolicySettings(TrainConfig(epochs=100, steps_per_epoch=1000, batch_size=32))
 
 
@@ -106,19 +106,19 @@ def run(
     history = fit(
         net,
         settings.train,
-        policy_learning.batch_maker(data, train_rows, image),
+        policy_learning.batch_maker(data, train_rows, image, cores.scene),
         policy_learning.mse_loss,
         device=device,
         checkpoint=checkpoint,
         validate=(
-            (lambda n: policy_learning.validation_loss(n, data, val_rows, image, device))
+            (lambda n: policy_learning.validation_loss(n, data, val_rows, image, cores.scene, device))
             if len(val_rows)
             else None
         ),
         on_epoch=epoch_done,
         on_step=(lambda done, total: on_step(f"{kind} policy steps", done, total)) if on_step else None,
     )
-    policy = policy_learning.CuttingPolicy(net, image, device)
+    policy = policy_learning.CuttingPolicy(net, image, cores.scene, device)
     validation = {
         split: policy_learning.validate(policy, cores, cores.indices(split), cores.scene)
         for split in ("eval", "ood")
@@ -132,8 +132,10 @@ def run(
             training=asdict(settings.train),
             image=data_ds.attrs["image"],
             kind=kind,
+            scene=data_ds.attrs["scene"],
             validation=validation,
             train_seconds=float(np.sum(history.seconds)),
+            resumed_from_epoch=history.resumed_from_epoch,
         )
     assert w.dataset is not None
     run_dir.remove()

@@ -15,9 +15,19 @@ from ninja_cli.store import Store
 def test_help_lists_only_working_commands(cli) -> None:
     result = cli("--help")
     assert result.exit_code == 0
-    for command in ("gen-cores", "import-cores", "data", "sim", "optimize-demos"):
+    for command in (
+        "gen-cores",
+        "import-cores",
+        "data",
+        "sim",
+        "optimize-demos",
+        "augment-tolerance",
+        "train-estimator",
+        "train-policy",
+        "train",
+    ):
         assert command in result.stdout
-    for planned in ("augment-tolerance", "train-policy", "evaluate", "deploy", "pipeline"):
+    for planned in ("evaluate", "deploy", "pipeline"):
         assert planned not in result.stdout
 
 

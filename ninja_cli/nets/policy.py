@@ -1,9 +1,17 @@
 """The adaptive cutting policy: a CNN encoder and an MLP head (paper §III-C, original §7.2).
 
-Input (B, 3, R, R) = [distance image, knife image, tolerance image] (`ninja_cli.images`);
-output (B, 2) = (θ_k, θ_v) in radians, the next blade angle and travel direction. The encoder
-halves the resolution down to 4 pixels (6 down blocks at 256 px as the original, 4 at 64 px),
-then a valid 4×4 convolution makes one 256-vector.
+Input (B, 3, R, R) = [distance image, knife image, tolerance image] (`ninja_cli.images`) and
+the same knife pose and tolerance as numbers, (B, 4) = normalized (x, y, θ, τ)
+(`images.policy_state`); output (B, 2) = (θ_k, θ_v) in radians, the next blade angle and travel
+direction. The encoder halves the resolution down to 4 pixels (6 down blocks at 256 px as the
+original, 4 at 64 px), then a valid 4×4 convolution makes one 256-vector, to which the MLP head
+appends the state vector.
+
+Why the numbers too: the images are the paper's observation, but a 64 px pixel is 1.9 mm,
+as large as one knife step (2 mm) and a tolerance increment (2.5 mm), and max-pooling blurs the
+blade's position further. Measured on the quick set, the image-only network could not keep
+the blade out of the core at τ = 0.005 and did not order its paths by τ; with the state vector
+it can (docs/benchmarks.md). `state_inputs = 0` is the original's image-only network.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ class PolicyNetConfig:
     base_width: int = 16
     max_width: int = 256
     hidden: int = 256
+    state_inputs: int = 4  # (x, y, θ, τ) appended to the image features; 0 = images only
 
     @property
     def depth(self) -> int:
@@ -48,7 +57,7 @@ class PolicyNet(nn.Module):
         )
         h = config.hidden
         self.head = nn.Sequential(
-            nn.Linear(h, h),
+            nn.Linear(h + config.state_inputs, h),
             nn.ReLU(True),
             nn.BatchNorm1d(h),
             nn.Linear(h, h),
@@ -57,5 +66,8 @@ class PolicyNet(nn.Module):
             nn.Linear(h, 2),
         )
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.encoder(x))
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        features = self.encoder(x)
+        if self.config.state_inputs:
+            features = torch.cat([features, state.to(features.dtype)], 1)
+        return self.head(features)

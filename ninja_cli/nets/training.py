@@ -22,7 +22,8 @@ from torch import nn
 
 from ninja_cli.errors import ConfigError
 
-BatchFn = Callable[[torch.Generator, int], tuple[torch.Tensor, torch.Tensor]]
+Inputs = torch.Tensor | tuple[torch.Tensor, ...]  # a network's positional inputs
+BatchFn = Callable[[torch.Generator, int], tuple[Inputs, torch.Tensor]]
 LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 EpochCallback = Callable[[int, int, dict[str, float]], None]  # (epoch done, epochs, last losses)
 
@@ -61,6 +62,15 @@ def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextM
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
+def to_device(x: Inputs, device: torch.device, memory: torch.memory_format) -> tuple[torch.Tensor, ...]:
+    """Inputs as a tuple on `device`, images (4-D) in the memory format the network was put in."""
+    parts = x if isinstance(x, tuple) else (x,)
+    return tuple(
+        t.to(device, non_blocking=True).contiguous(memory_format=memory) if t.dim() == 4 else t.to(device)
+        for t in parts
+    )
+
+
 def prepare(net: nn.Module, device: torch.device, channels_last: bool) -> nn.Module:
     net = net.to(device)
     return net.to(memory_format=torch.channels_last) if channels_last else net
@@ -71,6 +81,7 @@ class History:
     train_loss: list[float] = field(default_factory=list)  # mean over each epoch
     val_loss: list[float] = field(default_factory=list)  # after each epoch, if validated
     seconds: list[float] = field(default_factory=list)  # wall time of each epoch
+    resumed_from_epoch: int = 0  # epochs that came from a checkpoint of an interrupted run
 
     def as_dict(self) -> dict[str, list[float]]:
         return {"train_loss": self.train_loss, "val_loss": self.val_loss, "seconds": self.seconds}
@@ -111,8 +122,8 @@ def fit(
         state = torch.load(checkpoint, map_location=device, weights_only=True)
         net.load_state_dict(state["model"])
         optim.load_state_dict(state["optim"])
-        history = History(**state["history"])
         start = int(state["epoch"])
+        history = History(**state["history"], resumed_from_epoch=start)
     memory = torch.channels_last if config.channels_last else torch.contiguous_format
     for epoch in range(start, config.epochs):
         t0 = time.perf_counter()
@@ -121,10 +132,10 @@ def fit(
         total = 0.0
         for step in range(config.steps_per_epoch):
             x, y = make_batch(generator, config.batch_size)
-            x = x.to(device, non_blocking=True).contiguous(memory_format=memory)
+            inputs = to_device(x, device, memory)
             y = y.to(device, non_blocking=True)
             with autocast(device, config.bf16):
-                prediction = net(x)
+                prediction = net(*inputs)
             loss = loss_fn(prediction.float(), y)
             optim.zero_grad(set_to_none=True)
             loss.backward()

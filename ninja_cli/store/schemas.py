@@ -135,7 +135,7 @@ POLICY = Schema(
     kind="policy",
     version=1,
     arrays={"history/train_loss": ArraySpec("float64", 1), "history/val_loss": ArraySpec("float64", 1)},
-    attrs=("architecture", "tensors", "training", "image", "kind", "validation"),
+    attrs=("architecture", "tensors", "training", "image", "scene", "kind", "validation"),
     regenerate="roboninja train-policy",
     description="cutting policy: [distance, knife, tolerance] images → (θ_k, θ_v)",
 )

@@ -1,0 +1,120 @@
+"""Learning-half benchmark: quality and time of train-estimator and both train-policy runs on
+the quick preset, and the inference cost of one control step (estimator + policy, batch 1).
+
+    python benchmarks/learning.py --data-dir data          # needs quick cores and demos there
+    python benchmarks/learning.py --inference-only          # 64 px and 256 px inference only
+
+Training goes through the CLI exactly as a user runs it (`--json`); the quality bar of the
+learning issue is printed next to each number. Inference is timed for the quick (64 px) and
+paper (256 px) networks, bf16 autocast against float32 in the same run (the ratio).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ninja_cli import images
+from ninja_cli.config import ImageConfig, SceneConfig
+from ninja_cli.estimation import Estimator
+from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.policy_learning import CuttingPolicy
+
+
+def control_step_ms(resolution: int, bf16: bool, repeats: int = 30) -> float:
+    """Median ms of one control step: collision map → estimator → mask → distance → policy."""
+    image = ImageConfig(resolution=resolution)
+    estimator = Estimator(UNet(UNetConfig(resolution=resolution)), image)
+    policy = CuttingPolicy(PolicyNet(PolicyNetConfig(resolution=resolution)), image, SceneConfig())
+    estimator.bf16 = policy.bf16 = bf16
+    points = np.array([[0.47, 0.12], [0.48, 0.09]])
+    pose = torch.tensor([[0.47, 0.15, 0.1]])
+    tau = torch.tensor([0.005])
+    times = []
+    for i in range(repeats + 5):
+        t0 = time.perf_counter()
+        mask = estimator.estimate(points)
+        distance = torch.as_tensor(images.distance_image(mask))[None]
+        policy.act(distance, pose, tau)
+        if i >= 5:
+            times.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(times))
+
+
+def inference() -> dict:
+    rows = {}
+    for resolution, budget in ((64, 5.0), (256, 40.0)):
+        bf16, fp32 = control_step_ms(resolution, True), control_step_ms(resolution, False)
+        rows[resolution] = {"bf16_ms": bf16, "fp32_ms": fp32, "budget_ms": budget}
+        print(
+            f"control step {resolution} px: bf16 {bf16:.2f} ms, fp32 {fp32:.2f} ms "
+            f"(fp32/bf16 {fp32 / bf16:.2f}); budget {budget} ms"
+        )
+    return rows
+
+
+def _cli(*args: str) -> dict:
+    exe = Path(sys.executable).with_name("roboninja")
+    t0 = time.perf_counter()
+    result = subprocess.run([str(exe), *args, "--json"], capture_output=True, text=True)
+    if result.returncode:
+        sys.exit(result.stderr)
+    out = json.loads(result.stdout)
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def training(data_dir: str) -> dict:
+    d = ["--data-dir", data_dir]
+    est = _cli("train-estimator", "--preset", "quick", "--no-resume", *d)
+    e, p = est["metrics"]["eval"], est["metrics"]["prior"]["eval"]
+    print(
+        f"train-estimator {est['ref']}: {est['wall_s']:.0f} s (≤ 240); eval IoU k=5 {e['iou']['5']:.3f} (≥ 0.85), "
+        f"front error k=5 {e['front_error_mm']['5']:.2f} mm vs prior {p['front_error_mm']['5']:.2f} mm "
+        f"(ratio {e['front_error_mm']['5'] / p['front_error_mm']['5']:.2f}, ≤ 0.6)"
+    )
+    o = est["metrics"].get("ood")
+    if o:
+        print(
+            f"  OOD: IoU k=5 {o['iou']['5']:.3f}, front error k=5 {o['front_error_mm']['5']:.2f} mm (report only)"
+        )
+    results = {"estimator": est}
+    for kind, flag in (("adaptive", []), ("non_adaptive", ["--non-adaptive"])):
+        data = _cli("augment-tolerance", "--preset", "quick", *flag, *d)
+        pol = _cli("train-policy", "--preset", "quick", "--data", data["ref"], "--no-resume", *d)
+        v = pol["validation"]["eval"]
+        print(
+            f"train-policy {kind} {pol['ref']}: {pol['wall_s']:.0f} s (≤ 240); collision-free τ=0.005 "
+            f"{v['0.005']['collision_free']:.2f} (≥ 0.9), cut τ=0 {v['0']['cut_geometric']:.3f} (≥ 0.8), "
+            f"clearance mm by τ {[round(v[t]['mean_clearance_mm'], 2) for t in v]}"
+        )
+        if "ood" in pol["validation"]:
+            w = pol["validation"]["ood"]
+            print(
+                f"  OOD: collision-free τ=0.005 {w['0.005']['collision_free']:.2f}, cut τ=0 {w['0']['cut_geometric']:.3f}"
+            )
+        results[kind] = pol
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--inference-only", action="store_true")
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    inference()
+    if not args.inference_only:
+        training(args.data_dir)
+
+
+if __name__ == "__main__":
+    main()

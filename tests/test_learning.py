@@ -1,0 +1,239 @@
+"""The learning half: training lowers the loss, models round-trip, training resumes, the
+pipeline skips finished work, and bad inputs give one-line errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ninja_cli import estimation, policy_learning
+from ninja_cli.config import Preset, SceneConfig, cores_preset
+from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.models import load_network, read_export
+from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.nets.training import TrainConfig, fit
+from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.store import Store
+from ninja_cli.store.runs import RUNS_DIR
+from stages import gen_cores, train_estimator
+from tests.test_cli import one_line_error
+
+CPU = torch.device("cpu")
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
+    """One `roboninja train --preset tiny` from fresh tiny cores (read-only for the tests)."""
+    store = Store(tmp_path_factory.mktemp("trained") / "data")
+    gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
+    result = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("roboninja")),
+            "train",
+            "--preset",
+            "tiny",
+            "--data-dir",
+            str(store.root),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return store, json.loads(result.stdout)
+
+
+def test_training_steps_lower_the_estimator_loss(tiny_store: Store) -> None:
+    cores = CoreSet(tiny_store.open("cores@latest"))
+    pool = train_estimator.build_train_pool(cores, 0)
+    make_batch = estimation.batch_maker(pool, cores.image)
+    torch.manual_seed(0)
+    history = fit(
+        UNet(UNetConfig(resolution=cores.image.resolution)),
+        TrainConfig(epochs=4, steps_per_epoch=6, batch_size=8, lr=1e-3),
+        make_batch,
+        estimation.bce_loss,
+        device=CPU,
+    )
+    assert history.train_loss[-1] < 0.8 * history.train_loss[0]
+
+
+def test_training_steps_lower_the_policy_loss(trained: tuple[Store, dict]) -> None:
+    store, _ = trained
+    data_ds = store.open("policy-data@v1")
+    cores = CoreSet(store.open("cores@v1"))
+    data = policy_learning.PolicyData.load(data_ds.group, cores)
+    rows, _ = data.split(0.0)
+    torch.manual_seed(0)
+    history = fit(
+        PolicyNet(PolicyNetConfig(resolution=cores.image.resolution)),
+        TrainConfig(epochs=4, steps_per_epoch=8, batch_size=16, lr=1e-3),
+        policy_learning.batch_maker(data, rows, cores.image, cores.scene),
+        policy_learning.mse_loss,
+        device=CPU,
+    )
+    assert history.train_loss[-1] < 0.7 * history.train_loss[0]
+
+
+def test_train_commits_every_model_and_a_second_call_does_no_work(trained: tuple[Store, dict], cli) -> None:
+    store, first = trained
+    stages = {row["stage"]: row for row in first["stages"]}
+    assert set(stages) == {
+        "optimize-demos",
+        "augment-tolerance adaptive",
+        "augment-tolerance non_adaptive",
+        "train-estimator",
+        "train-policy adaptive",
+        "train-policy non_adaptive",
+    }
+    assert not any(row["reused"] for row in first["stages"])
+    kinds = {
+        store.open(stages[f"train-policy {k}"]["ref"]).attrs["kind"] for k in ("adaptive", "non_adaptive")
+    }
+    assert kinds == {"adaptive", "non_adaptive"}
+    before = {k: store.versions(k) for k in ("demos", "policy-data", "estimator", "policy")}
+    t0 = time.monotonic()
+    second = cli.json("train", "--preset", "tiny", "--data-dir", store.root)
+    assert time.monotonic() - t0 < 20
+    assert all(row["reused"] for row in second["stages"])
+    assert [r["ref"] for r in second["stages"]] == [r["ref"] for r in first["stages"]]
+    assert {k: store.versions(k) for k in before} == before
+
+
+def test_models_load_and_export_to_identical_outputs(
+    trained: tuple[Store, dict], cli, tmp_path: Path
+) -> None:
+    store, _ = trained
+    x = torch.rand(3, 1, 32, 32)
+    for ref, inputs in (("estimator@v1", (x,)), ("policy@v1", (torch.rand(3, 3, 32, 32), torch.rand(3, 4)))):
+        ds = store.open(ref)
+        net = load_network(ds)
+        again = load_network(store.open(ref))
+        with torch.no_grad():
+            out = net(*inputs)
+            assert torch.equal(out, again(*inputs))
+        folder = tmp_path / ref.replace("@", "_")
+        cli.json("data", "export", ref, folder, "--data-dir", store.root)
+        assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json"}
+        config, exported = read_export(folder)
+        assert config["type"] == ds.kind and config["source"]["content_hash"] == ds.content_hash
+        with torch.no_grad():
+            assert torch.equal(out, exported.eval()(*inputs))
+        other = tmp_path / "imported"
+        imported = cli.json("data", "import", folder, "--data-dir", other)
+        with torch.no_grad():
+            assert torch.equal(out, load_network(Store(other).open(imported["ref"]))(*inputs))
+
+
+def test_plots_draw_estimator_and_policy(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
+    store, _ = trained
+    for ref in ("estimator@v1", "policy@v1"):
+        png = tmp_path / f"{ref.split('@')[0]}.png"
+        cli.json("data", "show", ref, "--plot", png, "--data-dir", store.root)
+        assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
+
+
+def test_json_keys_of_the_training_stages(trained: tuple[Store, dict]) -> None:
+    store, _ = trained
+    metrics = store.open("estimator@v1").attrs["metrics"]
+    for split in ("eval", "ood"):
+        assert set(metrics[split]["iou"]) == {"0", "3", "5", "9"}
+        assert set(metrics[split]["front_error_mm"]) == {"0", "3", "5", "9"}
+        assert split in metrics["prior"]
+    validation = store.open("policy@v1").attrs["validation"]
+    assert set(validation["eval"]) == {"0", "0.005", "0.01", "0.015", "0.02"}
+    assert set(validation["eval"]["0"]) == {"collision_free", "cut_geometric", "mean_clearance_mm"}
+
+
+def _roboninja(*args: str) -> list[str]:
+    return [str(Path(sys.executable).with_name("roboninja")), *args]
+
+
+@pytest.mark.parametrize("stage", ["train-estimator", "train-policy"])
+def test_killed_training_resumes_to_the_same_weights(
+    trained: tuple[Store, dict], tmp_path: Path, stage: str
+) -> None:
+    """SIGKILL once a checkpoint exists; rerunning resumes from it and commits exactly the weights
+    of an uninterrupted run (same seed, same machine)."""
+    source, _ = trained
+    copies = {}
+    for name in ("killed", "clean"):
+        copies[name] = tmp_path / name
+        subprocess.run(["cp", "-r", str(source.root), str(copies[name])], check=True)
+    args = ["--preset", "tiny", "--epochs", "40", "--json"]
+    args += ["--data", "policy-data@v1"] if stage == "train-policy" else []
+    proc = subprocess.Popen(
+        _roboninja(stage, *args, "--data-dir", str(copies["killed"])),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    runs = copies["killed"] / RUNS_DIR
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(runs.glob(f"{stage}-*/checkpoint.pt")):
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(30)
+    kind = "estimator" if stage == "train-estimator" else "policy"
+    n_before = len(Store(copies["killed"]).versions(kind))
+    resumed = subprocess.run(
+        _roboninja(stage, *args, "--data-dir", str(copies["killed"])), capture_output=True, text=True
+    )
+    clean = subprocess.run(
+        _roboninja(stage, *args, "--data-dir", str(copies["clean"])), capture_output=True, text=True
+    )
+    assert resumed.returncode == 0 and clean.returncode == 0, resumed.stderr[-2000:] + clean.stderr[-2000:]
+    a = Store(copies["killed"]).open(json.loads(resumed.stdout)["ref"])
+    b = Store(copies["clean"]).open(json.loads(clean.stdout)["ref"])
+    assert len(Store(copies["killed"]).versions(kind)) == n_before + 1
+    assert a.attrs["resumed_from_epoch"] > 0 and b.attrs["resumed_from_epoch"] == 0
+    for name in a.attrs["tensors"]:
+        assert np.array_equal(a.group[f"weights/{name}"][...], b.group[f"weights/{name}"][...]), name
+    assert not list(runs.glob(f"{stage}-*"))  # the run area is gone once committed
+
+
+def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
+    store, _ = trained
+    d = store.root
+    other = tmp_path / "other"
+    subprocess.run(["cp", "-r", str(d), str(other)], check=True)
+    gen_cores.run(
+        Store(other), dataclasses.replace(cores_preset(Preset.tiny), seed=5), SceneConfig()
+    )  # cores@v2
+    one_line_error(
+        cli("augment-tolerance", "--demos", "demos@v1", "--cores", "cores@v2", "--data-dir", other),
+        "optimized on cores@v1",
+    )
+    csv = tmp_path / "c.csv"
+    csv.write_text("0.46,0.05\n0.54,0.05\n0.54,0.13\n0.46,0.13\n")
+    assert cli("import-cores", csv, "--data-dir", other, "--resolution", "32").exit_code == 0  # cores@v3
+    one_line_error(cli("train-estimator", "--cores", "cores@v3", "--data-dir", other), "no train split")
+    one_line_error(cli("train", "--cores", "cores@v3", "--data-dir", other), "no train split")
+    gen_cores.run(
+        Store(other),
+        dataclasses.replace(
+            cores_preset(Preset.tiny),
+            image=dataclasses.replace(cores_preset(Preset.tiny).image, resolution=16),
+        ),
+        SceneConfig(),
+    )  # cores@v4, 16 px
+    small = cli.json("train-estimator", "--preset", "tiny", "--cores", "cores@v4", "--data-dir", other)
+    one_line_error(
+        cli("train", "--preset", "tiny", "--estimator", small["ref"], "--data-dir", other), "16", "32"
+    )
+    one_line_error(cli("train-policy", "--data", "demos@v1", "--data-dir", d), "'demos' dataset")
+    one_line_error(cli("train-estimator", "--device", "tpu", "--data-dir", d), "--device")
+    one_line_error(cli("train-estimator", "--epochs", "0", "--data-dir", d), "epochs")
+    one_line_error(cli("augment-tolerance", "--tolerance-range", "-1", "--data-dir", d), "tolerance range")
+    one_line_error(cli("data", "import", tmp_path, "--data-dir", other), "model.safetensors")
