@@ -61,6 +61,57 @@ def inference() -> dict:
     return rows
 
 
+def numerics(data_dir: str, steps: int = 300) -> None:
+    """bf16 autocast vs float32 on the same seed and batches: the loss after `steps` steps and
+    the time per step, for both networks (the check machine-notes.md asks for)."""
+    import dataclasses
+
+    from ninja_cli import estimation, policy_learning
+    from ninja_cli.geometry.coreset import CoreSet
+    from ninja_cli.nets.training import TrainConfig, fit
+    from ninja_cli.store import Store
+    from stages import train_estimator
+
+    store = Store(data_dir)
+    cores = CoreSet(store.open("cores@latest"))
+    pool = train_estimator.build_train_pool(cores, 200)
+    data_ref = next(
+        f"policy-data@v{v}"
+        for v in reversed(store.versions("policy-data"))
+        if store.open(f"policy-data@v{v}").attrs["kind"] == "adaptive"
+    )
+    data = policy_learning.PolicyData.load(store.open(data_ref).group, cores)
+    rows, _ = data.split(0.1)
+    cases = {
+        "estimator": (
+            lambda: UNet(UNetConfig(resolution=cores.image.resolution)),
+            estimation.batch_maker(pool, cores.image),
+            estimation.bce_loss,
+            32,
+        ),
+        "policy": (
+            lambda: PolicyNet(PolicyNetConfig(resolution=cores.image.resolution)),
+            policy_learning.batch_maker(data, rows, cores.image, cores.scene),
+            policy_learning.mse_loss,
+            128,
+        ),
+    }
+    for name, (make_net, make_batch, loss, batch) in cases.items():
+        result = {}
+        for bf16 in (False, True):
+            torch.manual_seed(0)
+            config = TrainConfig(epochs=3, steps_per_epoch=steps // 3, batch_size=batch, bf16=bf16)
+            config = dataclasses.replace(config, channels_last=True)
+            t0 = time.perf_counter()
+            history = fit(make_net(), config, make_batch, loss, device=torch.device("cpu"))
+            result[bf16] = (history.train_loss, (time.perf_counter() - t0) / steps)
+        (l32, t32), (l16, t16) = result[False], result[True]
+        print(
+            f"{name}: loss per epoch fp32 {[round(x, 4) for x in l32]}, bf16 {[round(x, 4) for x in l16]}; "
+            f"{1000 * t32:.0f} vs {1000 * t16:.0f} ms/step (fp32/bf16 {t32 / t16:.2f})"
+        )
+
+
 def _cli(*args: str) -> dict:
     exe = Path(sys.executable).with_name("roboninja")
     t0 = time.perf_counter()
@@ -109,8 +160,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--inference-only", action="store_true")
+    parser.add_argument("--numerics", action="store_true", help="bf16 vs float32 training only")
     args = parser.parse_args()
     torch.manual_seed(0)
+    if args.numerics:
+        numerics(args.data_dir)
+        return
     inference()
     if not args.inference_only:
         training(args.data_dir)

@@ -9,6 +9,11 @@ the policy learns to steer back onto the expert's path. The current blade angle 
 own current angle plus n_k (the original used the *next* angle plus noise, original §12 #15);
 the label blade angle is the expert's.
 
+The noise is larger than the original's 0.04 rad: one step of 0.04 rad moves the state 0.16 mm
+off the path, so the policy never saw a state it had to steer back from and, in closed loop,
+drifted into the core and ignored τ (measured on the quick set: collision-free 0.75 at τ = 0 and
+clearance not ordered by τ; with 0.25, clearance grows with τ — docs/benchmarks.md).
+
 Pure numpy, vectorized over all samples of a demo.
 """
 
@@ -24,7 +29,7 @@ from ninja_cli import kinematics
 @dataclass(frozen=True)
 class AugmentConfig:
     tolerance_range: float = 0.02  # τ ~ U[0, range], scene units
-    funnel_std: float = 0.04  # σ of the direction and blade-angle noise, radians
+    funnel_std: float = 0.25  # σ of the direction and blade-angle noise, radians (the original: 0.04)
     samples_per_step: int = 32  # K tuples per demo step
     last_iterations: int = 50  # sample paths from the optimizer's last N iterations
     seed: int = 0

@@ -31,7 +31,9 @@ def augment_tolerance(
     ] = None,
     preset: PresetOpt = Preset.quick,
     tolerance_range: Annotated[float, typer.Option(help="τ ~ U[0, range], scene units.")] = 0.02,
-    funnel_std: Annotated[float, typer.Option(help="σ of the direction/blade-angle noise, radians.")] = 0.04,
+    funnel_std: Annotated[
+        float, typer.Option(help="σ of the direction/blade-angle noise, radians (the original: 0.04).")
+    ] = 0.25,
     samples_per_step: Annotated[int, typer.Option(help="Tuples drawn per demo step.")] = 32,
     last_iterations: Annotated[
         int | None,
@@ -193,6 +195,10 @@ def train(
     ray_address: Annotated[
         str | None, typer.Option(help="'auto' or host:port of a running Ray cluster.")
     ] = None,
+    estimator: Annotated[
+        str | None,
+        typer.Option(help="Use this estimator instead of training one (same image size as the cores)."),
+    ] = None,
     device: DeviceOpt = "auto",
     data_dir: DataDir = None,
     json_out: JsonOut = False,
@@ -215,7 +221,13 @@ def train(
         settings = optimize_demos.RunSettings(executor, workers, ray_address, 0, batch)
         with progress_bars() as on_step:
             summary = stage.run(
-                open_store(data_dir), cores, preset, settings, device=resolve_device(device), on_step=on_step
+                open_store(data_dir),
+                cores,
+                preset,
+                settings,
+                device=resolve_device(device),
+                estimator_ref=estimator,
+                on_step=on_step,
             )
     if json_out:
         emit_json(summary)

@@ -93,10 +93,19 @@ def mse_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return nn.functional.mse_loss(prediction, target)
 
 
+@torch.inference_mode()
 def validation_loss(
-    net: nn.Module, data: PolicyData, rows: torch.Tensor, image: ImageConfig, scene: SceneConfig, device
+    net: nn.Module,
+    data: PolicyData,
+    rows: torch.Tensor,
+    image: ImageConfig,
+    scene: SceneConfig,
+    device: torch.device,
+    max_rows: int = 2048,
 ) -> float:
-    """Mean MSE over held-out rows, in fixed batches (no randomness)."""
+    """Mean MSE over (at most `max_rows`, evenly spaced) held-out rows: no randomness."""
+    if len(rows) > max_rows:
+        rows = rows[torch.linspace(0, len(rows) - 1, max_rows).long()]
     total = 0.0
     for start in range(0, len(rows), 512):
         x, y = data.inputs(rows[start : start + 512], image, scene)

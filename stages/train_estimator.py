@@ -48,7 +48,7 @@ def preset_settings(preset: Preset) -> EstimatorSettings:
     if preset is Preset.tiny:
         return EstimatorSettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8), extra_cores=4)
     if preset is Preset.quick:
-        return EstimatorSettings(TrainConfig(epochs=12, steps_per_epoch=100, batch_size=32), extra_cores=1000)
+        return EstimatorSettings(TrainConfig(epochs=16, steps_per_epoch=100, batch_size=32), extra_cores=1000)
     return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
 
 
