@@ -29,12 +29,14 @@ from ninja_cli.nets.unet import UNet, UNetConfig
 from ninja_cli.policy_learning import CuttingPolicy
 
 
-def control_step_ms(resolution: int, bf16: bool, repeats: int = 30) -> float:
-    """Median ms of one control step: collision map → estimator → mask → distance → policy."""
+def control_step_ms(resolution: int, bf16: bool | None, repeats: int = 50) -> float:
+    """Median ms of one control step: collision map → estimator → mask → distance → policy.
+    `bf16` None keeps each network's own choice (`Estimator`, `CuttingPolicy`)."""
     image = ImageConfig(resolution=resolution)
     estimator = Estimator(UNet(UNetConfig(resolution=resolution)), image)
     policy = CuttingPolicy(PolicyNet(PolicyNetConfig(resolution=resolution)), image, SceneConfig())
-    estimator.bf16 = policy.bf16 = bf16
+    if bf16 is not None:
+        estimator.bf16 = policy.bf16 = bf16
     points = np.array([[0.47, 0.12], [0.48, 0.09]])
     pose = torch.tensor([[0.47, 0.15, 0.1]])
     tau = torch.tensor([0.005])
@@ -52,11 +54,11 @@ def control_step_ms(resolution: int, bf16: bool, repeats: int = 30) -> float:
 def inference() -> dict:
     rows = {}
     for resolution, budget in ((64, 5.0), (256, 40.0)):
-        bf16, fp32 = control_step_ms(resolution, True), control_step_ms(resolution, False)
-        rows[resolution] = {"bf16_ms": bf16, "fp32_ms": fp32, "budget_ms": budget}
+        own, bf16, fp32 = (control_step_ms(resolution, b) for b in (None, True, False))
+        rows[resolution] = {"ms": own, "bf16_ms": bf16, "fp32_ms": fp32, "budget_ms": budget}
         print(
-            f"control step {resolution} px: bf16 {bf16:.2f} ms, fp32 {fp32:.2f} ms "
-            f"(fp32/bf16 {fp32 / bf16:.2f}); budget {budget} ms"
+            f"control step {resolution} px: {own:.2f} ms as shipped (budget {budget} ms); all bf16 "
+            f"{bf16:.2f} ms, all fp32 {fp32:.2f} ms (fp32/shipped {fp32 / own:.2f})"
         )
     return rows
 
@@ -124,7 +126,14 @@ def _cli(*args: str) -> dict:
 
 
 def training(data_dir: str) -> dict:
-    d = ["--data-dir", data_dir]
+    """Train in a scratch store holding only the cores and demos, so no stage is skipped."""
+    import shutil
+    import tempfile
+
+    scratch = Path(tempfile.mkdtemp(prefix="learning-bench-")) / "data"
+    for kind in ("cores", "demos"):
+        shutil.copytree(Path(data_dir) / kind, scratch / kind)
+    d = ["--data-dir", str(scratch)]
     est = _cli("train-estimator", "--preset", "quick", "--no-resume", *d)
     e, p = est["metrics"]["eval"], est["metrics"]["prior"]["eval"]
     print(

@@ -234,13 +234,13 @@ def train(
         return
     table = Table("stage", "version", "", "time", "headline")
     for row in summary.stages:
-        table.add_row(
-            row.stage,
-            row.ref,
-            "reused" if row.reused else "new",
-            f"{row.seconds:.0f} s",
-            f"{row.metric} {row.value:.3f}" if row.metric != "tuples" else f"{int(row.value)} tuples",
-        )
+        if row.value is None:
+            headline = f"{row.metric}: no such split"
+        elif row.metric == "tuples":
+            headline = f"{int(row.value)} tuples"
+        else:
+            headline = f"{row.metric} {row.value:.3f}"
+        table.add_row(row.stage, row.ref, "reused" if row.reused else "new", f"{row.seconds:.0f} s", headline)
     out.print(table)
     out.print(f"{summary.cores} → deployable models in {summary.seconds:.0f} s")
 

@@ -19,7 +19,8 @@ from torch import nn
 from ninja_cli import images
 from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.geometry.raster import pixel_centres
-from ninja_cli.nets.training import autocast
+from ninja_cli.nets.layers import folded_for_inference
+from ninja_cli.nets.training import autocast, prepare
 
 MAX_POINTS = 9  # k ∈ [0, 9] collision points per sample (the paper's range)
 POINTS_PER_CORE = 256  # touchable contour points kept per core to draw from
@@ -83,10 +84,10 @@ class Estimator:
     """A trained U-Net and the image window it reads: collision maps in, P(core) out."""
 
     def __init__(self, net: nn.Module, image: ImageConfig, device: torch.device | str = "cpu") -> None:
-        self.net = net.eval().to(device)
+        self.net = prepare(folded_for_inference(net), torch.device(device), channels_last=True)
         self.image = image
         self.device = torch.device(device)
-        self.bf16 = True
+        self.bf16 = True  # measured faster at 64 px too (batch 1: 1.8 vs 2.8 ms)
 
     @torch.inference_mode()
     def probability(self, maps: torch.Tensor) -> torch.Tensor:

@@ -21,6 +21,8 @@ Batches of knife and tolerance images are rendered in torch on the fly; nothing 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import shapely
 import torch
@@ -84,21 +86,25 @@ def core_from_probability(p_core: np.ndarray | torch.Tensor, threshold: float = 
     return p_core >= 1.0 - threshold
 
 
-def _pixel_grid(image: ImageConfig, device: torch.device | str, dtype: torch.dtype) -> torch.Tensor:
+@functools.lru_cache(maxsize=16)
+def _pixel_grid(
+    image: ImageConfig, device: torch.device, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
     x, y = pixel_centres(image)
-    return torch.as_tensor(np.stack([x, y], -1), dtype=dtype, device=device)  # (R, R, 2)
+    return torch.as_tensor(x, dtype=dtype, device=device), torch.as_tensor(y, dtype=dtype, device=device)
 
 
 def knife_images(poses: torch.Tensor, image: ImageConfig, blade_height: float = BLADE_HEIGHT) -> torch.Tensor:
     """(B, R, R) images of the blades at poses (B, 3) = (x, y, θ), tip at (x, y)."""
-    grid = _pixel_grid(image, poses.device, poses.dtype)
-    tip = poses[:, None, None, :2]
-    theta = poses[:, 2]
-    axis = torch.stack([-torch.sin(theta), torch.cos(theta)], -1)[:, None, None, :]  # tip → spine
-    rel = grid[None] - tip
-    t = torch.clamp((rel * axis).sum(-1) / blade_height, 0.0, 1.0)
-    gap = rel - t[..., None] * blade_height * axis
-    distance_px = torch.sqrt((gap * gap).sum(-1)) / pixel_size(image)
+    gx, gy = _pixel_grid(image, poses.device, poses.dtype)
+    dx = gx[None] - poses[:, 0, None, None]  # pixel centre relative to the tip
+    dy = gy[None] - poses[:, 1, None, None]
+    ax = -torch.sin(poses[:, 2])[:, None, None]  # unit vector tip → spine
+    ay = torch.cos(poses[:, 2])[:, None, None]
+    t = torch.clamp((dx * ax + dy * ay) / blade_height, 0.0, 1.0)  # nearest blade point, 0 = tip
+    ex = dx - t * (blade_height * ax)
+    ey = dy - t * (blade_height * ay)
+    distance_px = torch.sqrt(ex * ex + ey * ey) / pixel_size(image)
     return torch.clamp(1.5 - distance_px, 0.0, 1.0) * (1.0 - 0.5 * t)
 
 

@@ -17,7 +17,8 @@ from ninja_cli import images
 from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.control import kinematic
 from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.nets.training import autocast, to_device
+from ninja_cli.nets.layers import folded_for_inference
+from ninja_cli.nets.training import autocast, bf16_pays_off, prepare, to_device
 from ninja_cli.objectives import geometric_cut_ratio
 
 VALIDATION_TOLERANCES = (0.0, 0.005, 0.01, 0.015, 0.02)
@@ -121,11 +122,11 @@ class CuttingPolicy:
     def __init__(
         self, net: nn.Module, image: ImageConfig, scene: SceneConfig, device: torch.device | str = "cpu"
     ) -> None:
-        self.net = net.eval().to(device)
+        self.net = prepare(folded_for_inference(net), torch.device(device), channels_last=True)
         self.image = image
         self.scene = scene
         self.device = torch.device(device)
-        self.bf16 = True
+        self.bf16 = bf16_pays_off(image)
 
     @torch.inference_mode()
     def act(self, distance: torch.Tensor, poses: torch.Tensor, tolerance: torch.Tensor) -> torch.Tensor:

@@ -31,8 +31,8 @@ class StageRow:
     ref: str
     reused: bool
     seconds: float
-    metric: str  # the headline number, as text ("cut 0.864")
-    value: float
+    metric: str  # what the headline number is ("mean cut", "tuples", …)
+    value: float | None  # None where the cores lack the split it is measured on
 
 
 @dataclass
@@ -40,14 +40,6 @@ class TrainSummary:
     cores: str
     stages: list[StageRow] = field(default_factory=list)
     seconds: float = 0.0
-
-    @property
-    def estimator(self) -> str:
-        return next(r.ref for r in self.stages if r.stage == "train-estimator")
-
-    @property
-    def policies(self) -> dict[str, str]:
-        return {r.stage.split(" ")[-1]: r.ref for r in self.stages if r.stage.startswith("train-policy")}
 
 
 def augment_preset(preset: Preset, adaptive: bool) -> AugmentConfig:
@@ -140,14 +132,14 @@ def run(
             est.metrics["eval"]["iou"]["5"],
         )
         if "eval" in est.metrics
-        else StageRow("train-estimator", est.ref, est.reused, est.seconds, "", float("nan"))
+        else StageRow("train-estimator", est.ref, est.reused, est.seconds, "eval IoU k=5", None)
     )
     for i, name in enumerate(("adaptive", "non_adaptive")):
         stage_progress(f"train-policy {name}", 4 + i)
         pol = train_policy.run(
             store, data_refs[name], train_policy.preset_settings(preset), device=device, on_step=on_step
         )
-        free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free", float("nan"))
+        free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free")
         summary.stages.append(
             StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
         )

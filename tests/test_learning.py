@@ -230,10 +230,22 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     )  # cores@v4, 16 px
     small = cli.json("train-estimator", "--preset", "tiny", "--cores", "cores@v4", "--data-dir", other)
     one_line_error(
-        cli("train", "--preset", "tiny", "--estimator", small["ref"], "--data-dir", other), "16", "32"
+        cli(
+            "train",
+            "--preset",
+            "tiny",
+            "--cores",
+            "cores@v1",
+            "--estimator",
+            small["ref"],
+            "--data-dir",
+            other,
+        ),
+        "16",
+        "32",
     )
     one_line_error(cli("train-policy", "--data", "demos@v1", "--data-dir", d), "'demos' dataset")
     one_line_error(cli("train-estimator", "--device", "tpu", "--data-dir", d), "--device")
     one_line_error(cli("train-estimator", "--epochs", "0", "--data-dir", d), "epochs")
     one_line_error(cli("augment-tolerance", "--tolerance-range", "-1", "--data-dir", d), "tolerance range")
-    one_line_error(cli("data", "import", tmp_path, "--data-dir", other), "model.safetensors")
+    one_line_error(cli("data", "import", tmp_path, "--data-dir", other), "no config.json")
