@@ -98,11 +98,7 @@ def run_one(
 ) -> DemosSummary:
     """Optimize (or finish optimizing) every train core's demo for one energy weight, then commit."""
     t0 = time.perf_counter()
-    train = cores.indices("train")
-    if not train:
-        raise NinjaError(
-            f"{cores.dataset.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
-        )
+    train = cores.train_indices()
     sim = dataclasses.replace(sim, batch=settings.batch, max_actions=max(sim.max_actions, traj.n_actions))
     if eval_sim is not None:
         eval_sim = dataclasses.replace(

@@ -17,7 +17,6 @@ import torch
 from ninja_cli.augment import AugmentConfig
 from ninja_cli.config import Preset
 from ninja_cli.demos import DemoSet
-from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.models import check_same_resolution, image_of
 from stages import augment_tolerance, optimize_demos, train_estimator, train_policy
@@ -64,10 +63,7 @@ def run(
     t_all = time.perf_counter()
     cores_ds = store.open(cores_ref, expect_kind="cores")
     cores = CoreSet(cores_ds)
-    if not cores.indices("train"):
-        raise NinjaError(
-            f"{cores_ds.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
-        )
+    cores.train_indices()  # a user error, before any work, for sets without one
     given = store.open(estimator_ref, expect_kind="estimator") if estimator_ref else None
     if given is not None:
         check_same_resolution(

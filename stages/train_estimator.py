@@ -77,7 +77,7 @@ def _extra_pool_cores(cores: CoreSet, n: int) -> list[np.ndarray]:
 
 
 def build_train_pool(cores: CoreSet, extra: int) -> estimation.CorePool:
-    train = cores.indices("train")
+    train = cores.train_indices()
     contours = [cores.contour(i) for i in train]
     masks = [cores.mask(i) for i in train]
     for contour in _extra_pool_cores(cores, extra) if extra else []:
@@ -117,10 +117,7 @@ def run(
     t0 = time.perf_counter()
     cores_ds = store.open(cores_ref, expect_kind="cores")
     cores = CoreSet(cores_ds)
-    if not cores.indices("train"):
-        raise NinjaError(
-            f"{cores_ds.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
-        )
+    cores.train_indices()  # a user error, before any work, for sets without one
     image: ImageConfig = cores.image
     net_config = UNetConfig(resolution=image.resolution)
     params = {

@@ -16,7 +16,7 @@ import numpy as np
 import trimesh
 
 from ninja_cli.config import ImageConfig, SceneConfig
-from ninja_cli.errors import SchemaError
+from ninja_cli.errors import NinjaError, SchemaError
 from ninja_cli.geometry.mesh import extrude
 from ninja_cli.geometry.raster import rasterize
 from ninja_cli.geometry.shapes import CATEGORIES, MAX_PARAMS, PARAM_NAMES
@@ -152,6 +152,15 @@ class CoreSet:
             if (split is None or self.split(i) == split)
             and (category is None or self.category(i) == category)
         ]
+
+    def train_indices(self) -> list[int]:
+        """The train split, or a user error for sets that have none (imported cores)."""
+        train = self.indices("train")
+        if not train:
+            raise NinjaError(
+                f"{self.dataset.ref} has no train split (import-cores makes 'custom' cores; use gen-cores)"
+            )
+        return train
 
     def contour(self, i: int) -> np.ndarray:
         start = int(self._contour_ends[i - 1]) if i else 0

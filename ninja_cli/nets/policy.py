@@ -9,9 +9,9 @@ appends the state vector.
 
 Why the numbers too: the images are the paper's observation, but a 64 px pixel is 1.9 mm,
 as large as one knife step (2 mm) and a tolerance increment (2.5 mm), and max-pooling blurs the
-blade's position further. Measured on the quick set, the image-only network could not keep
-the blade out of the core at τ = 0.005 and did not order its paths by τ; with the state vector
-it can (docs/benchmarks.md). `state_inputs = 0` is the original's image-only network.
+blade's position further; the numbers give the head the exact pose. (What measurably fixed the
+quick policy was the larger funnel noise, `augment.AugmentConfig`; docs/benchmarks.md has the
+runs.) `state_inputs = 0` is the original's image-only network.
 """
 
 from __future__ import annotations
