@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -98,8 +99,13 @@ def show(
     out.print(f"  parents: {parents}")
     out.print(f"  params: {attrs['params']}", soft_wrap=True)
     table = Table("array", "shape", "dtype", "chunks")
+    weights = {p: a for p, a in info["arrays"].items() if p.startswith("weights/")}
     for path, a in info["arrays"].items():
-        table.add_row(path, str(tuple(a["shape"])), a["dtype"], str(tuple(a["chunks"])))
+        if path not in weights:
+            table.add_row(path, str(tuple(a["shape"])), a["dtype"], str(tuple(a["chunks"])))
+    if weights:  # a model: one row for its tensors rather than a hundred
+        count = sum(math.prod(a["shape"]) for a in weights.values())
+        table.add_row("weights/…", f"{len(weights)} tensors", f"{count:,} values", "")
     out.print(table)
     if "plot" in info:
         out.print(f"plot written to {info['plot']}")

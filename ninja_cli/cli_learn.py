@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -22,6 +23,10 @@ ResumeOpt = Annotated[
     ),
 ]
 EpochsOpt = Annotated[int | None, typer.Option(help="Training epochs. Default: the preset's.")]
+TensorboardOpt = Annotated[
+    Path | None,
+    typer.Option(help="Also write TensorBoard event files of the loss curves here (local only)."),
+]
 
 
 def augment_tolerance(
@@ -85,6 +90,7 @@ def train_estimator(
         typer.Option(help="Fresh train-distribution cores added to the train split. Default: the preset's."),
     ] = None,
     resume: ResumeOpt = True,
+    tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
     data_dir: DataDir = None,
     json_out: JsonOut = False,
@@ -105,6 +111,7 @@ def train_estimator(
                 settings,
                 device=resolve_device(device),
                 resume=resume,
+                tensorboard=tensorboard,
                 on_step=on_step,
             )
     if json_out:
@@ -135,6 +142,7 @@ def train_policy(
     preset: PresetOpt = Preset.quick,
     epochs: EpochsOpt = None,
     resume: ResumeOpt = True,
+    tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
     data_dir: DataDir = None,
     json_out: JsonOut = False,
@@ -155,6 +163,7 @@ def train_policy(
                 settings,
                 device=resolve_device(device),
                 resume=resume,
+                tensorboard=tensorboard,
                 on_step=on_step,
             )
     if json_out:
@@ -199,6 +208,7 @@ def train(
         str | None,
         typer.Option(help="Use this estimator instead of training one (same image size as the cores)."),
     ] = None,
+    tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
     data_dir: DataDir = None,
     json_out: JsonOut = False,
@@ -227,6 +237,7 @@ def train(
                 settings,
                 device=resolve_device(device),
                 estimator_ref=estimator,
+                tensorboard=tensorboard,
                 on_step=on_step,
             )
     if json_out:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 
@@ -56,6 +57,7 @@ def run(
     *,
     device: torch.device,
     estimator_ref: str | None = None,
+    tensorboard: Path | None = None,
     on_step: Progress | None = None,
 ) -> TrainSummary:
     """`estimator_ref`: use this estimator instead of training one (it must read the cores'
@@ -96,7 +98,7 @@ def run(
         )
     )
     data_refs = {}
-    for i, adaptive in enumerate((True, False)):
+    for i, adaptive in enumerate((False, True)):  # adaptive last: it is `@latest`
         name = "adaptive" if adaptive else "non_adaptive"
         stage_progress(f"augment-tolerance {name}", 1 + i)
         result = augment_tolerance.run(store, demos.ref, cores_ds.ref, augment_preset(preset, adaptive))
@@ -116,7 +118,12 @@ def run(
         est = train_estimator.EstimatorSummary(given.ref, 0.0, True, given.attrs["metrics"])
     else:
         est = train_estimator.run(
-            store, cores_ds.ref, train_estimator.preset_settings(preset), device=device, on_step=on_step
+            store,
+            cores_ds.ref,
+            train_estimator.preset_settings(preset),
+            device=device,
+            tensorboard=tensorboard,
+            on_step=on_step,
         )
     summary.stages.append(
         StageRow(
@@ -130,10 +137,15 @@ def run(
         if "eval" in est.metrics
         else StageRow("train-estimator", est.ref, est.reused, est.seconds, "eval IoU k=5", None)
     )
-    for i, name in enumerate(("adaptive", "non_adaptive")):
+    for i, name in enumerate(("non_adaptive", "adaptive")):
         stage_progress(f"train-policy {name}", 4 + i)
         pol = train_policy.run(
-            store, data_refs[name], train_policy.preset_settings(preset), device=device, on_step=on_step
+            store,
+            data_refs[name],
+            train_policy.preset_settings(preset),
+            device=device,
+            tensorboard=tensorboard,
+            on_step=on_step,
         )
         free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free")
         summary.stages.append(

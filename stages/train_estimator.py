@@ -12,6 +12,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,6 +24,7 @@ from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.geometry.shapes import IN_DISTRIBUTION
 from ninja_cli.models import write_weights
+from ninja_cli.nets.tensorboard import epoch_log
 from ninja_cli.nets.training import TrainConfig, fit
 from ninja_cli.nets.unet import UNet, UNetConfig
 from ninja_cli.store import Store, writer
@@ -48,7 +50,7 @@ def preset_settings(preset: Preset) -> EstimatorSettings:
     if preset is Preset.tiny:
         return EstimatorSettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8), extra_cores=4)
     if preset is Preset.quick:
-        return EstimatorSettings(TrainConfig(epochs=16, steps_per_epoch=100, batch_size=32), extra_cores=1000)
+        return EstimatorSettings(TrainConfig(epochs=14, steps_per_epoch=100, batch_size=32), extra_cores=1000)
     return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
 
 
@@ -112,6 +114,7 @@ def run(
     *,
     device: torch.device,
     resume: bool = True,
+    tensorboard: Path | None = None,
     on_step: Progress | None = None,
 ) -> EstimatorSummary:
     t0 = time.perf_counter()
@@ -137,19 +140,21 @@ def run(
         checkpoint.unlink(missing_ok=True)
 
     def epoch_done(epoch: int, epochs: int, losses: dict) -> None:
+        log(epoch, losses)
         if on_step:
             on_step("estimator epochs", epoch, epochs, f"loss {losses['train']:.4f}")
 
-    history = fit(
-        net,
-        settings.train,
-        estimation.batch_maker(pool, image),
-        estimation.bce_loss,
-        device=device,
-        checkpoint=checkpoint,
-        on_epoch=epoch_done,
-        on_step=(lambda done, total: on_step("estimator steps", done, total)) if on_step else None,
-    )
+    with epoch_log(tensorboard, f"{STAGE}-{run_dir.run_id}") as log:
+        history = fit(
+            net,
+            settings.train,
+            estimation.batch_maker(pool, image),
+            estimation.bce_loss,
+            device=device,
+            checkpoint=checkpoint,
+            on_epoch=epoch_done,
+            on_step=(lambda done, total: on_step("estimator steps", done, total)) if on_step else None,
+        )
     estimator = estimation.Estimator(net, image, device)
     prior = pool.masks.mean(0)
     metrics = measure(estimator, cores, prior)

@@ -11,6 +11,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,6 +22,7 @@ from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.models import image_of, write_weights
 from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.nets.tensorboard import epoch_log
 from ninja_cli.nets.training import TrainConfig, fit
 from ninja_cli.store import Store, writer
 from ninja_cli.store.refs import Ref
@@ -48,7 +50,7 @@ def preset_settings(preset: Preset) -> PolicySettings:
     if preset is Preset.tiny:
         return PolicySettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8))
     if preset is Preset.quick:
-        return PolicySettings(TrainConfig(epochs=10, steps_per_epoch=120, batch_size=128, lr=5e-4))
+        return PolicySettings(TrainConfig(epochs=10, steps_per_epoch=100, batch_size=128, lr=5e-4))
     return PolicySettings(TrainConfig(epochs=100, steps_per_epoch=1000, batch_size=32))
 
 
@@ -68,6 +70,7 @@ def run(
     *,
     device: torch.device,
     resume: bool = True,
+    tensorboard: Path | None = None,
     on_step: Progress | None = None,
 ) -> PolicySummary:
     t0 = time.perf_counter()
@@ -102,25 +105,27 @@ def run(
         checkpoint.unlink(missing_ok=True)
 
     def epoch_done(epoch: int, epochs: int, losses: dict) -> None:
+        log(epoch, losses)
         if on_step:
             info = f"loss {losses['train']:.4f}" + (f" val {losses['val']:.4f}" if "val" in losses else "")
             on_step(f"{kind} policy epochs", epoch, epochs, info)
 
-    history = fit(
-        net,
-        settings.train,
-        policy_learning.batch_maker(data, train_rows, image, cores.scene),
-        policy_learning.mse_loss,
-        device=device,
-        checkpoint=checkpoint,
-        validate=(
-            (lambda n: policy_learning.validation_loss(n, data, val_rows, image, cores.scene, device))
-            if len(val_rows)
-            else None
-        ),
-        on_epoch=epoch_done,
-        on_step=(lambda done, total: on_step(f"{kind} policy steps", done, total)) if on_step else None,
-    )
+    with epoch_log(tensorboard, f"{STAGE}-{run_dir.run_id}") as log:
+        history = fit(
+            net,
+            settings.train,
+            policy_learning.batch_maker(data, train_rows, image, cores.scene),
+            policy_learning.mse_loss,
+            device=device,
+            checkpoint=checkpoint,
+            validate=(
+                (lambda n: policy_learning.validation_loss(n, data, val_rows, image, cores.scene, device))
+                if len(val_rows)
+                else None
+            ),
+            on_epoch=epoch_done,
+            on_step=(lambda done, total: on_step(f"{kind} policy steps", done, total)) if on_step else None,
+        )
     policy = policy_learning.CuttingPolicy(net, image, cores.scene, device)
     validation = {
         split: policy_learning.validate(policy, cores, cores.indices(split), cores.scene)

@@ -249,3 +249,25 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     one_line_error(cli("train-estimator", "--epochs", "0", "--data-dir", d), "epochs")
     one_line_error(cli("augment-tolerance", "--tolerance-range", "-1", "--data-dir", d), "tolerance range")
     one_line_error(cli("data", "import", tmp_path, "--data-dir", other), "no config.json")
+
+
+def test_tensorboard_event_files_are_written(cli, fresh_store: Store, tmp_path: Path) -> None:
+    gen_cores.run(fresh_store, cores_preset(Preset.tiny), SceneConfig())
+    logs = tmp_path / "tb"
+    cli.json(
+        "train-estimator",
+        "--preset",
+        "tiny",
+        "--epochs",
+        "2",
+        "--tensorboard",
+        logs,
+        "--data-dir",
+        fresh_store.root,
+    )
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    [run] = list(logs.iterdir())
+    events = EventAccumulator(str(run))
+    events.Reload()
+    assert [s.step for s in events.Scalars("loss/train")] == [1, 2]
