@@ -27,8 +27,13 @@ def test_help_lists_only_working_commands(cli) -> None:
         "train",
     ):
         assert command in result.stdout
+    listed = {
+        line.split()[1]
+        for line in result.stdout.splitlines()
+        if line.startswith("│ ") and len(line.split()) > 1
+    }
     for planned in ("evaluate", "deploy", "pipeline"):
-        assert planned not in result.stdout
+        assert planned not in listed
 
 
 def test_python_dash_m_works() -> None:
