@@ -114,6 +114,41 @@ def numerics(data_dir: str, steps: int = 300) -> None:
         )
 
 
+def state_ablation(data_dir: str) -> None:
+    """The quick adaptive policy as shipped (images only) against the same with the pose and τ
+    also given as numbers (`PolicyNetConfig.state_inputs = 4`): same data, seed and steps."""
+    from ninja_cli import policy_learning
+    from ninja_cli.config import Preset
+    from ninja_cli.geometry.coreset import CoreSet
+    from ninja_cli.nets.training import fit
+    from ninja_cli.store import Store
+    from stages import train_policy
+
+    store = Store(data_dir)
+    data_ds = next(
+        store.open(f"policy-data@v{v}")
+        for v in reversed(store.versions("policy-data"))
+        if store.open(f"policy-data@v{v}").attrs["kind"] == "adaptive"
+    )
+    cores = CoreSet(store.open(f"cores@v{data_ds.attrs['parents'][1]['version']}"))
+    data = policy_learning.PolicyData.load(data_ds.group, cores)
+    rows, _ = data.split(0.1)
+    config = train_policy.preset_settings(Preset.quick).train
+    for state_inputs in (0, 4):
+        torch.manual_seed(config.seed)
+        net = PolicyNet(PolicyNetConfig(resolution=cores.image.resolution, state_inputs=state_inputs))
+        batches = policy_learning.batch_maker(data, rows, cores.image, cores.scene)
+        fit(net, config, batches, policy_learning.mse_loss, device=torch.device("cpu"))
+        policy = CuttingPolicy(net, cores.image, cores.scene)
+        for split in ("eval", "ood"):
+            v = policy_learning.validate(policy, cores, cores.indices(split), cores.scene)
+            print(
+                f"state_inputs={state_inputs} {split}: collision-free τ=0.005 {v['0.005']['collision_free']:.2f}, "
+                f"cut τ=0 {v['0']['cut_geometric']:.3f}, clearance mm by τ "
+                f"{[round(m['mean_clearance_mm'], 2) for m in v.values()]}"
+            )
+
+
 def _cli(*args: str) -> dict:
     exe = Path(sys.executable).with_name("roboninja")
     t0 = time.perf_counter()
@@ -170,10 +205,14 @@ def main() -> None:
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--inference-only", action="store_true")
     parser.add_argument("--numerics", action="store_true", help="bf16 vs float32 training only")
+    parser.add_argument("--state-ablation", action="store_true", help="policy with/without the state vector")
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.numerics:
         numerics(args.data_dir)
+        return
+    if args.state_ablation:
+        state_ablation(args.data_dir)
         return
     inference()
     if not args.inference_only:

@@ -1,17 +1,15 @@
 """The adaptive cutting policy: a CNN encoder and an MLP head (paper §III-C, original §7.2).
 
-Input (B, 3, R, R) = [distance image, knife image, tolerance image] (`ninja_cli.images`) and
-the same knife pose and tolerance as numbers, (B, 4) = normalized (x, y, θ, τ)
-(`images.policy_state`); output (B, 2) = (θ_k, θ_v) in radians, the next blade angle and travel
-direction. The encoder halves the resolution down to 4 pixels (6 down blocks at 256 px as the
-original, 4 at 64 px), then a valid 4×4 convolution makes one 256-vector, to which the MLP head
-appends the state vector.
+Input (B, 3, R, R) = [distance image, knife image, tolerance image] (`ninja_cli.images`);
+output (B, 2) = (θ_k, θ_v) in radians, the next blade angle and travel direction. The encoder
+halves the resolution down to 4 pixels (6 down blocks at 256 px as the original, 4 at 64 px),
+then a valid 4×4 convolution makes one 256-vector for the MLP head.
 
-Why the numbers too: the images are the paper's observation, but a 64 px pixel is 1.9 mm,
-as large as one knife step (2 mm) and a tolerance increment (2.5 mm), and max-pooling blurs the
-blade's position further; the numbers give the head the exact pose. (What measurably fixed the
-quick policy was the larger funnel noise, `augment.AugmentConfig`; docs/benchmarks.md has the
-runs.) `state_inputs = 0` is the original's image-only network.
+`state_inputs = 4` also hands the head the pose and τ as numbers ((B, 4), `images.policy_state`),
+since a 64 px pixel (1.9 mm) is as large as a knife step. Measured on the quick set it is not
+needed once the funnel noise is right (`augment.AugmentConfig`), and it generalizes worse: OOD
+collision-free at τ = 0.005 0.7 with it, 1.0 without (docs/benchmarks.md). So the default is
+the paper's image-only network; `benchmarks/learning.py --state-ablation` reruns the comparison.
 """
 
 from __future__ import annotations
@@ -32,7 +30,7 @@ class PolicyNetConfig:
     base_width: int = 16
     max_width: int = 256
     hidden: int = 256
-    state_inputs: int = 4  # (x, y, θ, τ) appended to the image features; 0 = images only
+    state_inputs: int = 0  # 4: also append (x, y, θ, τ) to the image features (an ablation)
 
     @property
     def depth(self) -> int:
