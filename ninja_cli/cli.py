@@ -1,11 +1,12 @@
 """The `roboninja` command line: one command per pipeline stage, plus `data` and `sim`.
 
 The commands are defined by group in `cli_cores`, `cli_demos`, `cli_learn`, `cli_data` and
-`cli_sim`; this module only assembles them.
+`cli_sim` (and `cli_eval`); this module only assembles them.
 
 Examples:
     roboninja gen-cores --preset quick
     roboninja train --preset quick --workers 2
+    roboninja evaluate --preset quick --workers 2
     roboninja data show estimator@latest --plot estimator.png
 """
 
@@ -15,7 +16,7 @@ from typing import Annotated
 
 import typer
 
-from ninja_cli import __version__, cli_cores, cli_demos, cli_learn
+from ninja_cli import __version__, cli_cores, cli_demos, cli_eval, cli_learn
 from ninja_cli.cli_data import app as data_app
 from ninja_cli.cli_sim import app as sim_app
 from ninja_cli.console import state
@@ -55,6 +56,7 @@ app.command("augment-tolerance")(cli_learn.augment_tolerance)
 app.command("train-estimator")(cli_learn.train_estimator)
 app.command("train-policy")(cli_learn.train_policy)
 app.command("train")(cli_learn.train)
+app.command("evaluate")(cli_eval.evaluate)
 
 
 def _expand_multi_value_options(

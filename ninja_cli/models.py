@@ -94,6 +94,23 @@ def load_network(ds: Dataset) -> nn.Module:
     return _load_state(net, state, ds.ref)
 
 
+def network_payload(ds: Dataset) -> dict[str, Any]:
+    """A model version as plain data (architecture, arrays, image), for workers without the store."""
+    attrs = ds.attrs
+    state = {name: ds.group[f"weights/{name}"][...] for name in attrs["tensors"]}
+    return {
+        "ref": ds.ref,
+        "hash": ds.content_hash,
+        "architecture": attrs["architecture"],
+        "state": state,
+        "image": attrs["image"],
+    }
+
+
+def network_from_payload(payload: dict[str, Any]) -> nn.Module:
+    return _load_state(build(payload["architecture"]), payload["state"], payload["ref"])
+
+
 def image_of(ds_attrs: dict[str, Any]) -> ImageConfig:
     return ImageConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ds_attrs["image"].items()})
 

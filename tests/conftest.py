@@ -1,8 +1,11 @@
-"""Shared fixtures: one tiny store per session, a CLI runner that separates stdout from stderr."""
+"""Shared fixtures: a tiny store and a tiny trained store per session, a CLI runner that
+separates stdout from stderr."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -45,3 +48,26 @@ class Cli:
 @pytest.fixture()
 def cli() -> Cli:
     return Cli()
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
+    """One `roboninja train --preset tiny` from fresh tiny cores (read-only for the tests)."""
+    store = Store(tmp_path_factory.mktemp("trained") / "data")
+    gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
+    result = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("roboninja")),
+            "train",
+            "--preset",
+            "tiny",
+            "--data-dir",
+            str(store.root),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return store, json.loads(result.stdout)

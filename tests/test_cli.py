@@ -25,6 +25,7 @@ def test_help_lists_only_working_commands(cli) -> None:
         "train-estimator",
         "train-policy",
         "train",
+        "evaluate",
     ):
         assert command in result.stdout
     listed = {
@@ -32,7 +33,7 @@ def test_help_lists_only_working_commands(cli) -> None:
         for line in result.stdout.splitlines()
         if line.startswith("│ ") and len(line.split()) > 1
     }
-    for planned in ("evaluate", "deploy", "pipeline"):
+    for planned in ("deploy", "pipeline"):
         assert planned not in listed
 
 

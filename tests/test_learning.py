@@ -31,29 +31,6 @@ from tests.test_cli import one_line_error
 CPU = torch.device("cpu")
 
 
-@pytest.fixture(scope="session")
-def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
-    """One `roboninja train --preset tiny` from fresh tiny cores (read-only for the tests)."""
-    store = Store(tmp_path_factory.mktemp("trained") / "data")
-    gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
-    result = subprocess.run(
-        [
-            str(Path(sys.executable).with_name("roboninja")),
-            "train",
-            "--preset",
-            "tiny",
-            "--data-dir",
-            str(store.root),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-    return store, json.loads(result.stdout)
-
-
 def test_training_steps_lower_the_estimator_loss(tiny_store: Store) -> None:
     cores = CoreSet(tiny_store.open("cores@latest"))
     pool = train_estimator.build_train_pool(cores, 0)

@@ -140,7 +140,36 @@ POLICY = Schema(
     description="cutting policy: [distance, knife, tolerance] images → (θ_k, θ_v)",
 )
 
-SCHEMAS: dict[str, Schema] = {s.kind: s for s in (CORES, DEMOS, POLICY_DATA, ESTIMATOR, POLICY)}
+EVALUATION = Schema(
+    kind="evaluation",
+    version=1,
+    arrays={
+        # one episode per (method, core), ReplayBuffer layout: one row per executed move
+        "data/pose": ArraySpec("float64", 2),  # (N, 3) the pose each move reached, retractions included
+        "data/move": ArraySpec("int8", 1),  # (N,) 0 forward, 1 retract
+        "data/collision": ArraySpec("bool", 1),  # (N,) the blade met the core on this move
+        "data/contact": ArraySpec("float64", 2),  # (N, 2) where (NaN on moves without collision)
+        "data/energy": ArraySpec("float64", 1),  # (N,) NaN where the env has no energy
+        "data/tolerance": ArraySpec("float64", 1),  # (N,) τ the move was chosen with (NaN: retraction)
+        "meta/episode_ends": ArraySpec("int64", 1),
+        "meta/core_index": ArraySpec("int64", 1),  # index into the parent cores dataset
+        "meta/split": ArraySpec("int8", 1),  # index into attrs["splits"]
+        "meta/method": ArraySpec("int8", 1),  # index into attrs["methods"]
+        "meta/outcome": ArraySpec("int8", 1),  # index into attrs["outcomes"]
+        "meta/stop": ArraySpec("int64", 1),  # moves the metrics count (a failing move excluded)
+        "meta/metrics": ArraySpec("float64", 2),  # (n, K) per episode, names in attrs["metric_names"]
+        # the estimated core mask before the first move and after each collision
+        "estimate/mask": ArraySpec("bool", 3),  # (E, R, R)
+        "estimate/episode": ArraySpec("int64", 1),  # (E,) episode it belongs to
+        "estimate/move": ArraySpec("int64", 1),  # (E,) index within its episode of the move after
+        # which it was made (-1: before the first move)
+    },
+    attrs=("methods", "outcomes", "splits", "metric_names", "env", "table", "image", "scene", "settings"),
+    regenerate="roboninja evaluate",
+    description="closed-loop cutting episodes of each method on each core, and Table I",
+)
+
+SCHEMAS: dict[str, Schema] = {s.kind: s for s in (CORES, DEMOS, POLICY_DATA, ESTIMATOR, POLICY, EVALUATION)}
 
 
 def schema_for(kind: str) -> Schema:

@@ -1,0 +1,255 @@
+"""`roboninja evaluate`: the closed loop, every method, Table I, the report and the ablations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ninja_cli.config import Preset
+from ninja_cli.console import emit_json, out, progress_bars, user_errors
+from ninja_cli.errors import ConfigError
+from ninja_cli.executors import Executor
+from ninja_cli.options import DataDir, JsonOut, open_store, replace_checked
+
+ABLATE_CHOICES = ("threshold", "tolerance-increment", "retract-steps")
+
+
+def _loop(
+    threshold: float | None,
+    retract_steps: int | None,
+    tolerance_increment: float | None,
+    max_moves: int | None,
+):
+    from ninja_cli.closed_loop import LoopConfig
+
+    return replace_checked(
+        LoopConfig(),
+        threshold=threshold,
+        retract_steps=retract_steps,
+        tolerance_increment=tolerance_increment,
+        max_moves=max_moves,
+    )
+
+
+def evaluate(
+    preset: Annotated[
+        Preset, typer.Option(help="Sizes the MPM grid: tiny (tests), quick (default), paper (GPU scale).")
+    ] = Preset.quick,
+    methods: Annotated[
+        str, typer.Option(help="all, or a comma list of roboninja, non_adaptive, greedy, nn, rl.")
+    ] = "all",
+    env: Annotated[
+        str, typer.Option(help="mpm (physics: energy and physical cut) or geometric (fast, no energy).")
+    ] = "mpm",
+    cores: Annotated[
+        str, typer.Option(help="Cores to evaluate on (imported ones too, with --split custom).")
+    ] = "cores@latest",
+    split: Annotated[str, typer.Option(help="Comma list of splits: eval, ood, custom.")] = "eval,ood",
+    estimator: Annotated[str, typer.Option(help="State estimator version.")] = "estimator@latest",
+    policy: Annotated[
+        str | None, typer.Option(help="RoboNinja's (adaptive) policy. Default: the latest adaptive one.")
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Parallel workers (processes or Ray tasks).")] = 1,
+    executor: Annotated[Executor, typer.Option(help="local processes or Ray.")] = Executor.local,
+    ray_address: Annotated[
+        str | None, typer.Option(help="'auto' or host:port of a running Ray cluster.")
+    ] = None,
+    batch: Annotated[
+        int | None,
+        typer.Option(help="Episodes per job, run in lockstep. Default: all (geometric), ≤ 4 (mpm)."),
+    ] = None,
+    threshold: Annotated[
+        float | None, typer.Option(help="S_thr, the estimator's mask threshold (0.3).")
+    ] = None,
+    retract_steps: Annotated[
+        int | None, typer.Option(help="R_dis, moves retracted after a collision (8).")
+    ] = None,
+    tolerance_increment: Annotated[
+        float | None, typer.Option(help="τ+, tolerance raise after a collision (0.005).")
+    ] = None,
+    max_moves: Annotated[
+        int | None, typer.Option(help="Step cap per episode, retractions included (300).")
+    ] = None,
+    report: Annotated[
+        Path | None,
+        typer.Option(help="Also write a static HTML report (tables, figures, one page per episode) here."),
+    ] = None,
+    ablate: Annotated[
+        str | None,
+        typer.Option(
+            help="Instead of Table I, sweep one parameter of RoboNinja: threshold, tolerance-increment or retract-steps."
+        ),
+    ] = None,
+    data_dir: DataDir = None,
+    json_out: JsonOut = False,
+) -> None:
+    """Run the methods in the closed loop on the eval and OOD cores → an `evaluation` version and Table I.
+
+    Each episode: collision points → estimator → mask → distance image → method → next pose;
+    on a collision the knife retracts R_dis moves and (RoboNinja) raises its tolerance. Table I
+    is printed and written as Markdown, CSV and JSON under <data-dir>/tables/. Interrupted runs
+    resume: rerun the same command.
+
+    Example: roboninja evaluate --preset quick --workers 2 --report report/
+    """
+    from stages import evaluate as stage
+
+    with user_errors():
+        if workers < 1:
+            raise ConfigError("--workers must be at least 1")
+        if batch is not None and batch < 1:
+            raise ConfigError("--batch must be at least 1")
+        splits = [s.strip() for s in split.split(",") if s.strip()]
+        if not splits:
+            raise ConfigError("--split needs at least one split")
+        loop = _loop(threshold, retract_steps, tolerance_increment, max_moves)
+        settings = stage.RunSettings(executor, workers, ray_address, batch)
+        store = open_store(data_dir)
+        if ablate is not None:
+            if ablate not in ABLATE_CHOICES:
+                raise ConfigError(f"--ablate must be one of {', '.join(ABLATE_CHOICES)}, got {ablate!r}")
+            with progress_bars() as on_step:
+                result = stage.ablate(
+                    store,
+                    cores,
+                    ablate,
+                    splits,
+                    env,
+                    preset,
+                    settings,
+                    estimator_ref=estimator,
+                    policy_ref=policy,
+                    loop=loop,
+                    on_step=on_step,
+                )
+            _report_ablation(result, store.root / "tables", json_out)
+            return
+        with progress_bars() as on_step:
+            summary, _ = stage.run(
+                store,
+                cores,
+                stage.parse_methods(methods),
+                splits,
+                env,
+                preset,
+                settings,
+                estimator_ref=estimator,
+                policy_ref=policy,
+                loop=loop,
+                on_step=on_step,
+            )
+        tables = _write_tables(summary, store.root / "tables")
+        index = _write_report(store, summary.ref, report) if report is not None else None
+    if json_out:
+        keys = (
+            "completion",
+            "cut_mass",
+            "collision_ratio",
+            "energy_mean",
+            "energy_max",
+            "cut_physical",
+            "episodes",
+        )
+        emit_json(
+            {
+                "ref": summary.ref,
+                "seconds": summary.seconds,
+                "env": summary.env,
+                "episodes": summary.episodes,
+                "resumed": summary.resumed,
+                "models": summary.models,
+                "table": {
+                    m: {s: {k: v[k] for k in keys} for s, v in by.items()} for m, by in summary.table.items()
+                },
+                "tables": [str(p) for p in tables],
+                "report": str(index) if index else None,
+            }
+        )
+        return
+    _print_table(summary.table, summary.splits, f"Table I ({summary.env} env, {summary.ref})")
+    out.print(f"tables: {', '.join(str(p) for p in tables)}")
+    if index is not None:
+        out.print(f"report: {index}")
+    resumed = f", {summary.resumed} episodes resumed" if summary.resumed else ""
+    out.print(
+        f"committed [bold]{summary.ref}[/bold]: {summary.episodes} episodes in {summary.seconds:.0f} s{resumed}"
+    )
+
+
+def _print_table(table: dict, splits: list[str], title: str) -> None:
+    from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell, label
+
+    view = Table(title=title, title_justify="left")
+    view.add_column("Method")
+    for s in splits:
+        for _, name in COLUMNS:
+            view.add_column(f"{SPLIT_LABELS.get(s, s)[:3]} {name}", justify="right")
+    for method, by_split in table.items():
+        view.add_row(label(method), *(cell(by_split[s][k]) for s in splits for k, _ in COLUMNS))
+    out.print(view)
+
+
+def _write_tables(summary, folder: Path) -> list[Path]:
+    from ninja_cli.report.table import write_tables
+
+    stem = summary.ref.replace("@", "-")
+    return write_tables(
+        summary.table, summary.splits, folder, stem, f"Table I ({summary.env} env, {summary.ref})"
+    )
+
+
+def _write_report(store, ref: str, folder: Path) -> Path:
+    from ninja_cli.report.html_report import write_report
+    from ninja_cli.report.plots import parent_cores
+
+    ds = store.open(ref, expect_kind="evaluation")
+    cores = parent_cores(ds)
+    assert cores is not None  # its cores were just read
+    with progress_bars() as on_step:
+        return write_report(ds, cores, folder, on_step=lambda done, total: on_step("report", done, total))
+
+
+def _report_ablation(result, folder: Path, json_out: bool) -> None:
+    from ninja_cli.report.ablation_plot import plot_ablation
+
+    stem = f"ablation-{result.parameter}-{result.env}"
+    folder.mkdir(parents=True, exist_ok=True)
+    figure = plot_ablation(
+        result.parameter, result.values, result.results, result.splits, folder / f"{stem}.png"
+    )
+    data = folder / f"{stem}.json"
+    data.write_text(
+        json.dumps(
+            {
+                "parameter": result.parameter,
+                "values": result.values,
+                "env": result.env,
+                "results": result.results,
+            },
+            indent=2,
+        )
+    )
+    if json_out:
+        emit_json(result.__dict__ | {"figure": str(figure), "data": str(data)})
+        return
+    view = Table(title=f"RoboNinja against {result.parameter} ({result.env} env)", title_justify="left")
+    view.add_column(result.parameter, justify="right")
+    for s in result.splits:
+        view.add_column(f"{s} cut mass", justify="right")
+        view.add_column(f"{s} collision", justify="right")
+        view.add_column(f"{s} completion", justify="right")
+    for value, cells in zip(result.values, result.results, strict=True):
+        view.add_row(
+            f"{value:g}",
+            *(
+                f"{cells[s][k]:.3f}"
+                for s in result.splits
+                for k in ("cut_mass", "collision_ratio", "completion")
+            ),
+        )
+    out.print(view)
+    out.print(f"figure: {figure}\ndata: {data} ({result.seconds:.0f} s)")

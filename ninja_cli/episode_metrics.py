@@ -1,0 +1,91 @@
+"""Table I's metrics of one closed-loop episode (paper §V-A), with the original's defects fixed.
+
+- completion: the knife reached the board (never after a failure).
+- cut mass: the cuttable flesh left of the *forward* path at the stop, over all cuttable flesh
+  (`objectives.cuttable_region`). A failed episode's path ends where it stopped: only flesh above
+  that height counts, as the original's per-move trapezoids did; retractions take back what
+  they undo (net area). Unlike the trapezoids, the area is exact for paths that turn upwards.
+- collision ratio: collisions over counted moves (retractions included, as in the original).
+- energy mean / max: over counted moves (NaN for an env without energy). The original dropped the
+  last move when no move failed (`[:-1]` with stop = -1, original §9.3); here every counted move
+  counts and the failing move, the one whose energy ended the episode, does not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from ninja_cli.closed_loop import FORWARD, Episode
+from ninja_cli.config import SceneConfig
+from ninja_cli.objectives import cuttable_region
+
+METRIC_NAMES = (
+    "completion",
+    "cut_mass",
+    "collision_ratio",
+    "energy_mean",
+    "energy_max",
+    "cut_physical",
+    "collisions",
+    "moves",
+)
+
+
+def forward_path(start: np.ndarray, poses: np.ndarray, move: np.ndarray) -> np.ndarray:
+    """(T + 1, 3) the forward path left after executing moves (retractions pop what they undo)."""
+    path = [np.asarray(start, np.float64)]
+    for pose, kind in zip(poses, move, strict=True):
+        if kind == FORWARD:
+            path.append(np.asarray(pose, np.float64))
+        elif len(path) > 1:
+            path.pop()
+    return np.stack(path)
+
+
+def cut_so_far(path: np.ndarray, contour: np.ndarray | None, scene: SceneConfig) -> float:
+    """Fraction of the cuttable flesh left of `path` and above the height where it ends."""
+    region = cuttable_region(contour, scene)
+    if region.area <= 0:
+        return 0.0
+    far_left = scene.meat_lower[0] - 1.0
+    top = scene.meat_upper[1] + 1.0
+    xy = np.asarray(path)[:, :2]
+    ring = np.vstack([[far_left, top], [xy[0, 0], top], xy, [far_left, xy[-1, 1]]])
+    left = shapely.make_valid(shapely.Polygon(ring))
+    return float(region.polygon.intersection(left).area / region.area)
+
+
+def episode_metrics(
+    episode: Episode,
+    contour: np.ndarray | None,
+    scene: SceneConfig,
+    physical_cut: float = float("nan"),
+) -> dict[str, float]:
+    """The metrics of one episode, keyed by METRIC_NAMES."""
+    k = episode.stop
+    start = np.array([*scene.knife_start, 0.0])
+    path = forward_path(start, episode.poses[:k], episode.move[:k])
+    energy = episode.energy[:k]
+    has_energy = k > 0 and bool(np.isfinite(energy).all())
+    collisions = int(episode.collision[:k].sum())
+    return {
+        "completion": float(episode.outcome == "complete"),
+        "cut_mass": cut_so_far(path, contour, scene),
+        "collision_ratio": collisions / k if k else 0.0,
+        "energy_mean": float(energy.mean()) if has_energy else float("nan"),
+        "energy_max": float(energy.max()) if has_energy else float("nan"),
+        "cut_physical": float(physical_cut),
+        "collisions": float(collisions),
+        "moves": float(k),
+    }
+
+
+def summarize(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Table I's cell block for a set of episodes: means of each metric, and the count."""
+    keys = ("completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max")
+    out = {key: float(np.mean([r[key] for r in rows])) if rows else float("nan") for key in keys}
+    physical = [r["cut_physical"] for r in rows if np.isfinite(r["cut_physical"])]
+    out["cut_physical"] = float(np.mean(physical)) if physical else float("nan")
+    out["episodes"] = len(rows)
+    return out
