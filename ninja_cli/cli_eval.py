@@ -129,7 +129,7 @@ def evaluate(
             _report_ablation(result, store.root / "tables", json_out)
             return
         with progress_bars() as on_step:
-            summary, _ = stage.run(
+            summary = stage.run(
                 store,
                 cores,
                 stage.parse_methods(methods),
@@ -161,6 +161,7 @@ def evaluate(
                 "env": summary.env,
                 "episodes": summary.episodes,
                 "resumed": summary.resumed,
+                "reused": summary.reused,
                 "models": summary.models,
                 "table": {
                     m: {s: {k: v[k] for k in keys} for s, v in by.items()} for m, by in summary.table.items()
@@ -176,21 +177,27 @@ def evaluate(
         out.print(f"report: {index}")
     resumed = f", {summary.resumed} episodes resumed" if summary.resumed else ""
     out.print(
-        f"committed [bold]{summary.ref}[/bold]: {summary.episodes} episodes in {summary.seconds:.0f} s{resumed}"
+        f"{'reused' if summary.reused else 'committed'} [bold]{summary.ref}[/bold]: "
+        f"{summary.episodes} episodes in {summary.seconds:.0f} s{resumed}"
     )
 
 
 def _print_table(table: dict, splits: list[str], title: str) -> None:
+    """One block per split (a terminal is too narrow for the paper's side-by-side layout)."""
     from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell, label
 
-    view = Table(title=title, title_justify="left")
-    view.add_column("Method")
     for s in splits:
-        for _, name in COLUMNS:
-            view.add_column(f"{SPLIT_LABELS.get(s, s)[:3]} {name}", justify="right")
-    for method, by_split in table.items():
-        view.add_row(label(method), *(cell(by_split[s][k]) for s in splits for k, _ in COLUMNS))
-    out.print(view)
+        n = sorted({int(by[s]["episodes"]) for by in table.values()})
+        view = Table(
+            title=f"{title}: {SPLIT_LABELS.get(s, s)} ({'/'.join(map(str, n))} cores)", title_justify="left"
+        )
+        view.add_column("Method")
+        for name in ("Complete ↑", "Cut ↑", "Collide ↓", "Eng ↓", "Eng max ↓", "Cut phys ↑"):
+            view.add_column(name, justify="right")
+        for method, by_split in table.items():
+            cells = [cell(by_split[s][k]) for k, _ in COLUMNS]
+            view.add_row(label(method), *cells, cell(by_split[s].get("cut_physical")))
+        out.print(view)
 
 
 def _write_tables(summary, folder: Path) -> list[Path]:

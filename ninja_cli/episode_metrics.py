@@ -81,11 +81,12 @@ def episode_metrics(
     }
 
 
-def summarize(rows: list[dict[str, float]]) -> dict[str, float]:
-    """Table I's cell block for a set of episodes: means of each metric, and the count."""
-    keys = ("completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max")
-    out = {key: float(np.mean([r[key] for r in rows])) if rows else float("nan") for key in keys}
-    physical = [r["cut_physical"] for r in rows if np.isfinite(r["cut_physical"])]
-    out["cut_physical"] = float(np.mean(physical)) if physical else float("nan")
+def summarize(rows: list[dict[str, float]]) -> dict[str, float | None]:
+    """Table I's cell block for a set of episodes: the mean of each metric (None where no
+    episode has it: energy in the geometric env), and the count."""
+    out: dict[str, float | None] = {}
+    for key in ("completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max", "cut_physical"):
+        values = [r[key] for r in rows if np.isfinite(r[key])]
+        out[key] = float(np.mean(values)) if values else None
     out["episodes"] = len(rows)
     return out

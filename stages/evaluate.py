@@ -30,6 +30,7 @@ from ninja_cli.sim.config import SimConfig, sim_preset
 from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.refs import Ref
 from ninja_cli.store.runs import RunDir
+from ninja_cli.store.store import find_matching
 
 METHODS = ("roboninja", "non_adaptive", "greedy", "nn", "rl")
 POLICY_KINDS = {"roboninja": "adaptive", "non_adaptive": "non_adaptive", "rl": "rl"}
@@ -74,6 +75,7 @@ class EvaluationSummary:
     table: dict[str, dict[str, dict[str, float]]]
     seconds: float = 0.0
     models: dict[str, str] = field(default_factory=dict)
+    reused: bool = False
 
 
 def parse_methods(text: str) -> list[str]:
@@ -250,8 +252,7 @@ def run_job(
     """Run `method` on a few cores in one batch (in a worker); episodes and metrics as parts."""
     import torch
 
-    if threads:
-        torch.set_num_threads(threads)
+    torch.set_num_threads(threads)
     from ninja_cli.estimation import Estimator
 
     image = image_of(estimator)
@@ -270,7 +271,8 @@ def run_job(
     for b, (core, ep) in enumerate(zip(core_indices, episodes, strict=True)):
         cut = float(physical[b]) if physical is not None else float("nan")
         metrics = episode_metrics(ep, contours[b], scene, cut)
-        parts.append((_episode_arrays(ep), {"core_index": core, "method": method, "metrics": metrics}))
+        values = np.array([metrics[k] for k in METRIC_NAMES])  # NaN where a metric does not exist
+        parts.append((_episode_arrays(ep) | {"metrics": values}, {"core_index": core, "method": method}))
     return parts
 
 
@@ -288,6 +290,10 @@ def _episode_arrays(ep: Episode) -> dict[str, np.ndarray]:
         "outcome": np.array(OUTCOMES.index(ep.outcome)),
         "stop": np.array(ep.stop),
     }
+
+
+def _metrics(arrays: dict[str, np.ndarray]) -> dict[str, float]:
+    return dict(zip(METRIC_NAMES, arrays["metrics"].tolist(), strict=True))
 
 
 def _episode_from(arrays: dict[str, np.ndarray]) -> Episode:
@@ -324,9 +330,10 @@ def run(
     loop: LoopConfig | None = None,
     on_step: Progress | None = None,
     commit: bool = True,
-) -> tuple[EvaluationSummary, list[tuple[dict, dict]]]:
-    """Evaluate `methods` on the cores of `splits`; commits an `evaluation` version (unless
-    `commit` is False, for ablation sweeps) and returns its summary and the episode parts."""
+) -> EvaluationSummary:
+    """Evaluate `methods` on the cores of `splits` and commit an `evaluation` version (unless
+    `commit` is False, for ablation sweeps). An identical committed evaluation (same models,
+    cores, env and parameters, however it was scheduled) is reused, not rerun."""
     t0 = time.perf_counter()
     loop = loop or LoopConfig()
     if env not in ENVS:
@@ -337,6 +344,33 @@ def run(
     models = resolve_models(store, methods, estimator_ref, policy_ref, cores.image)
     scene = cores.scene
     sim = mpm_config(preset) if env == "mpm" else None
+    params = {
+        "methods": methods,
+        "splits": splits,
+        "env": env,
+        "preset": preset.value,
+        "sim": to_params(sim) if sim is not None else None,
+        "loop": to_params(loop),
+    }
+    parents = [cores_ds, models.estimator, *models.policies.values()]
+    if models.nn_demos is not None:
+        parents.append(models.nn_demos.dataset)
+    models_used = {"estimator": models.estimator.ref} | {m: ds.ref for m, ds in models.policies.items()}
+    existing = find_matching(store, "evaluation", "evaluate", params, parents) if commit else None
+    if existing is not None:
+        g = existing.group
+        return EvaluationSummary(
+            existing.ref,
+            env,
+            splits,
+            methods,
+            int(g["meta/method"].shape[0]),
+            0,
+            existing.attrs["table"],
+            time.perf_counter() - t0,
+            models_used,
+            reused=True,
+        )
     identity = {
         "cores": cores_ds.as_parent(),
         "estimator": models.estimator.as_parent(),
@@ -350,7 +384,9 @@ def run(
     indices = [i for s in splits for i in per_split[s]]
     batch = settings.batch or default_batch(env, len(indices), settings.workers)
     estimator_payload = network_payload(models.estimator)
-    threads = 1 if settings.workers > 1 and settings.executor is Executor.local else 0  # 0: torch's default
+    # one torch thread per job: the networks are small, and measured here a second thread
+    # competing with another process made each policy call 12× slower (165 vs 14 ms)
+    threads = 1
 
     def part_key(method: str, core: int) -> str:
         return f"{method}-{models.key(method)}-{core:05d}"
@@ -405,12 +441,11 @@ def run(
     split_of = {i: s for s in splits for i in per_split[s]}
     table = {
         m: {
-            s: summarize([meta["metrics"] for mm, i, _, meta in results if mm == m and split_of[i] == s])
+            s: summarize([_metrics(arrays) for mm, i, arrays, _ in results if mm == m and split_of[i] == s])
             for s in splits
         }
         for m in methods
     }
-    parts = [(arrays, meta) for _, _, arrays, meta in results]
     summary = EvaluationSummary(
         ref="",
         env=env,
@@ -419,31 +454,24 @@ def run(
         episodes=len(results),
         resumed=resumed,
         table=table,
-        models={"estimator": models.estimator.ref} | {m: ds.ref for m, ds in models.policies.items()},
+        models=models_used,
     )
     if commit:
-        params = {
-            "methods": methods,
-            "splits": splits,
-            "env": env,
-            "preset": preset.value,
-            "sim": to_params(sim) if sim is not None else None,
-            "loop": to_params(loop),
-            "run": to_params(settings) | {"executor": settings.executor.value},
-        }
-        parents = [cores_ds, models.estimator, *models.policies.values()]
-        if models.nn_demos is not None:
-            parents.append(models.nn_demos.dataset)
+        run_params = to_params(settings) | {"executor": settings.executor.value, "batch": batch}
         with writer(store, "evaluation", stage="evaluate", params=params, parents=parents) as w:
-            write_evaluation(w, results, split_of, splits, methods, env, table, cores, scene, loop)
+            write_evaluation(
+                w, results, split_of, splits, methods, env, table, cores, scene, loop, run_params
+            )
         assert w.dataset is not None
         summary.ref = w.dataset.ref
         run_dir.remove()
     summary.seconds = time.perf_counter() - t0
-    return summary, parts
+    return summary
 
 
-def write_evaluation(w, results, split_of, splits, methods, env, table, cores: CoreSet, scene, loop) -> None:
+def write_evaluation(
+    w, results, split_of, splits, methods, env, table, cores: CoreSet, scene, loop, run_params: dict
+) -> None:
     """Stack the episodes (method-major, then split, then core) into the ReplayBuffer layout."""
     order = sorted(results, key=lambda r: (methods.index(r[0]), splits.index(split_of[r[1]]), r[1]))
     eps = [_episode_from(arrays) for _, _, arrays, _ in order]
@@ -459,7 +487,7 @@ def write_evaluation(w, results, split_of, splits, methods, env, table, cores: C
     w.array("meta/method", np.array([methods.index(r[0]) for r in order], np.int8), compress=False)
     w.array("meta/outcome", np.array([OUTCOMES.index(e.outcome) for e in eps], np.int8), compress=False)
     w.array("meta/stop", np.array([e.stop for e in eps], np.int64), compress=False)
-    w.array("meta/metrics", np.array([[r[3]["metrics"][k] for k in METRIC_NAMES] for r in order], np.float64))
+    w.array("meta/metrics", np.stack([r[2]["metrics"] for r in order]).astype(np.float64))
     w.array("estimate/mask", np.concatenate([e.masks for e in eps]).astype(bool), chunk_rows=256)
     w.array(
         "estimate/episode",
@@ -475,7 +503,7 @@ def write_evaluation(w, results, split_of, splits, methods, env, table, cores: C
         table=table,
         image=to_params(cores.image),
         scene=to_params(scene),
-        settings={"loop": to_params(loop)},
+        settings={"loop": to_params(loop), "run": run_params},
     )
 
 
@@ -523,7 +551,7 @@ def ablate(
             on_step(f"ablate {parameter}", k, len(values), f"{value:g}")
         cast = int(value) if field_name == "retract_steps" else float(value)
         point = dataclasses.replace(base, **{field_name: cast})
-        summary, _ = run(
+        summary = run(
             store,
             cores_ref,
             ["roboninja"],

@@ -6,6 +6,8 @@ costs about the sum of its scenes and saves only the launches.
 Gradients use checkpoint/recompute: the state at each chunk boundary is kept on the host,
 and a chunk is re-simulated (with every intermediate stored) just before it is
 back-propagated, so memory is bounded by one chunk whatever the horizon.
+A closed loop drives the same kernels one action at a time (`reset_state`, `step`): no
+horizon limit, and to the bit the energies and particles a `rollout` of those poses gives.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ class CuttingSim:
         self.n = 0
         self.offsets = np.zeros(1, dtype=np.int64)
         self.n_scenes = 0
+        self.knife_poses = np.zeros((0, 3))  # the stepped knives' current poses (n_scenes, 3)
+        self._frame: int | None = None  # the stepped state's frame; None: no stepped state
         self.last_timing: dict[str, float] = {}  # phases of the last energy_and_grad call
 
     @property
@@ -105,6 +109,59 @@ class CuttingSim:
             sdf[b], normal[b] = core_field(self.config, contour)
         self.mpm.core_sdf.from_numpy(sdf)
         self.mpm.core_normal.from_numpy(normal)
+        self.reset_state()
+
+    def reset_state(self, poses: np.ndarray | None = None) -> None:
+        """Put the loaded scenes' initial state in the working frame for `step`, the knives
+        at `poses` (n_scenes, 3), by default the scene's start with the blade vertical."""
+        self._check_alive()
+        if self.n_scenes == 0:
+            raise NinjaError("load scenes before resetting the simulator")
+        start = np.array([*self.config.scene.knife_start, 0.0])
+        poses = np.tile(start, (self.n_scenes, 1)) if poses is None else np.array(poses, dtype=np.float64)
+        self._check_step_poses(poses)
+        self._write_frame0(self._initial_state)
+        self.knife_poses, self._frame = poses, 0
+
+    def _check_step_poses(self, poses: np.ndarray) -> None:
+        if poses.shape != (self.n_scenes, 3) or not np.all(np.isfinite(poses)):
+            raise NinjaError(f"poses must be finite, shaped ({self.n_scenes}, 3), got {poses.shape}")
+
+    def step(self, poses: np.ndarray) -> np.ndarray:
+        """Move every knife linearly from its current pose to `poses` (n_scenes, 3) over one
+        action step and return each scene's energy (n_scenes,), as `rollout` would.
+
+        Only this move's substep poses are in the knife field and its work in slot 0, so the
+        number of steps is not bounded by `max_actions`. A finished scene is given its
+        current pose: its knife idles while its material keeps evolving.
+        """
+        self._check_alive()
+        if self._frame is None:
+            raise NinjaError("call reset_state() before stepping: rollouts replace the stepped state")
+        poses = np.array(poses, dtype=np.float64)
+        self._check_step_poses(poses)
+        n_sub, f, frames = self.config.substeps_per_action, self._frame, self.mpm.frames
+        pairs = np.stack([self.knife_poses, poses], axis=1)  # (n_scenes, 2, 3): this move's two poses
+        move = np.stack([kinematics.substep_poses(pair, n_sub) for pair in pairs])
+        self._set_knife(move)
+        self.mpm.work.fill(0)
+        for j in range(n_sub):
+            self.mpm.substep(f, j, 0, self.n)
+            f = (f + 1) % frames
+        if frames > 2:
+            self.mpm.copy_frame(f, 0, self.n)
+            f = 0
+        self.knife_poses, self._frame = poses, f
+        return self.mpm.work.to_numpy()[: self.n_scenes, 0] * self.energy_scale
+
+    def positions(self) -> list[np.ndarray]:
+        """Current particle positions per scene (n_b, dim) of the stepped state."""
+        self._check_alive()
+        if self._frame is None:
+            raise NinjaError("no stepped state: call reset_state() first")
+        x = self._read_frame(self._frame)[0]
+        self._check_bounds(x)
+        return self._split(x)
 
     def _set_knife(self, substep_poses: np.ndarray) -> None:
         """substep_poses: (B_active, S, 3); padded with the last pose to the field's capacity."""
@@ -152,6 +209,7 @@ class CuttingSim:
         `on_step(done, total)` is called after every action step.
         """
         self._check_alive()
+        self._frame = None
         n_steps = poses.shape[1] - 1
         self._set_knife(self._substep_poses(poses))
         self.mpm.work.fill(0)
@@ -185,6 +243,7 @@ class CuttingSim:
         with the initial state; for physics checks that need finer time than an action.
         """
         self._check_alive()
+        self._frame = None
         self._set_knife(np.tile(np.array([[[0.0, 10.0, 0.0]]]), (self.n_scenes, 2, 1)))
         self.mpm.work.fill(0)
         self._write_frame0(self._initial_state)
@@ -220,6 +279,7 @@ class CuttingSim:
         self._check_alive()
         if not self.requires_grad:
             raise NinjaError("build the simulator with requires_grad=True to get gradients")
+        self._frame = None
         m, c = self.mpm, self.config
         n_steps, n_sub = poses.shape[1] - 1, c.substeps_per_action
         sub = self._substep_poses(poses)
