@@ -14,11 +14,10 @@
 from __future__ import annotations
 
 import numpy as np
-import shapely
 
 from ninja_cli.closed_loop import FORWARD, Episode
 from ninja_cli.config import SceneConfig
-from ninja_cli.objectives import cuttable_region
+from ninja_cli.objectives import cuttable_region, left_of_path
 
 METRIC_NAMES = (
     "completion",
@@ -48,12 +47,7 @@ def cut_so_far(path: np.ndarray, contour: np.ndarray | None, scene: SceneConfig)
     region = cuttable_region(contour, scene)
     if region.area <= 0:
         return 0.0
-    far_left = scene.meat_lower[0] - 1.0
-    top = scene.meat_upper[1] + 1.0
-    xy = np.asarray(path)[:, :2]
-    ring = np.vstack([[far_left, top], [xy[0, 0], top], xy, [far_left, xy[-1, 1]]])
-    left = shapely.make_valid(shapely.Polygon(ring))
-    return float(region.polygon.intersection(left).area / region.area)
+    return float(region.polygon.intersection(left_of_path(path, scene, to_board=False)).area / region.area)
 
 
 def episode_metrics(

@@ -114,12 +114,15 @@ def cuttable_region(
     return CutRegion(region, float(region.area))
 
 
-def left_of_path(poses: np.ndarray, scene: SceneConfig) -> shapely.Geometry:
-    """The part of the plane left of the knife path, extended straight up and straight down."""
+def left_of_path(poses: np.ndarray, scene: SceneConfig, to_board: bool = True) -> shapely.Geometry:
+    """The part of the plane left of the knife path, extended straight up and (`to_board`)
+    straight down; otherwise closed horizontally where the path ends, for a cut that stopped
+    part-way (the flesh below its end is still attached)."""
     far_left = scene.meat_lower[0] - 1.0
     top, bottom = scene.meat_upper[1] + 1.0, scene.meat_lower[1] - 1.0
     path = np.asarray(poses)[:, :2]
-    ring = np.vstack([[far_left, top], [path[0, 0], top], path, [path[-1, 0], bottom], [far_left, bottom]])
+    end = [[path[-1, 0], bottom], [far_left, bottom]] if to_board else [[far_left, path[-1, 1]]]
+    ring = np.vstack([[far_left, top], [path[0, 0], top], path, *end])
     return shapely.make_valid(shapely.Polygon(ring))
 
 
@@ -132,7 +135,12 @@ def geometric_cut_ratio(poses: np.ndarray, contour: np.ndarray | None, scene: Sc
 
 
 def physical_cut_ratio(
-    initial: np.ndarray, final: np.ndarray, poses: np.ndarray, contour: np.ndarray | None, scene: SceneConfig
+    initial: np.ndarray,
+    final: np.ndarray,
+    poses: np.ndarray,
+    contour: np.ndarray | None,
+    scene: SceneConfig,
+    to_board: bool = True,
 ) -> float:
     """Fraction of the cuttable flesh (by mass) that ends up left of the knife path.
 
@@ -143,5 +151,5 @@ def physical_cut_ratio(
     started = shapely.contains_xy(region.polygon, initial[:, 0], initial[:, 1])
     if not started.any():
         return 0.0
-    left = shapely.contains_xy(left_of_path(poses, scene), final[:, 0], final[:, 1])
+    left = shapely.contains_xy(left_of_path(poses, scene, to_board), final[:, 0], final[:, 1])
     return float(np.count_nonzero(started & left) / np.count_nonzero(started))

@@ -46,5 +46,6 @@ class Env(Protocol):
 
     def physical_cut(self, paths: Sequence[np.ndarray]) -> np.ndarray | None:
         """Per scene, the fraction of the cuttable flesh that ended up left of its forward path
-        (poses (T, 3)), measured on the material; None where the env has no material."""
+        (poses (T, 3)) and above where that path ends, measured on the material; None where the
+        env has no material."""
         ...

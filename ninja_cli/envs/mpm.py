@@ -75,7 +75,7 @@ class MpmEnv:
         final = sim.positions()
         return np.array(
             [
-                physical_cut_ratio(initial, x, np.asarray(path), contour, self.scene)
+                physical_cut_ratio(initial, x, np.asarray(path), contour, self.scene, to_board=False)
                 for initial, x, path, contour in zip(sim.initial, final, paths, self.contours, strict=True)
             ]
         )
