@@ -182,21 +182,28 @@ def evaluate(
     )
 
 
+SHORT = ("Complete ↑", "Cut ↑", "Collide ↓", "Eng ↓", "Eng max ↓")
+
+
 def _print_table(table: dict, splits: list[str], title: str) -> None:
-    """One block per split (a terminal is too narrow for the paper's side-by-side layout)."""
+    """The paper's layout (splits side by side) where the terminal is wide enough, else one
+    block per split."""
     from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell, label
 
-    for s in splits:
-        n = sorted({int(by[s]["episodes"]) for by in table.values()})
-        view = Table(
-            title=f"{title}: {SPLIT_LABELS.get(s, s)} ({'/'.join(map(str, n))} cores)", title_justify="left"
+    groups = [splits] if out.width >= 40 + 52 * len(splits) else [[s] for s in splits]
+    for group in groups:
+        names = ", ".join(
+            f"{SPLIT_LABELS.get(s, s)} ({'/'.join(map(str, sorted({int(b[s]['episodes']) for b in table.values()})))} cores)"
+            for s in group
         )
+        view = Table(title=f"{title}: {names}", title_justify="left")
         view.add_column("Method")
-        for name in ("Complete ↑", "Cut ↑", "Collide ↓", "Eng ↓", "Eng max ↓", "Cut phys ↑"):
-            view.add_column(name, justify="right")
+        for s in group:
+            prefix = f"{s} " if len(group) > 1 else ""
+            for name in SHORT:
+                view.add_column(prefix + name, justify="right")
         for method, by_split in table.items():
-            cells = [cell(by_split[s][k]) for k, _ in COLUMNS]
-            view.add_row(label(method), *cells, cell(by_split[s].get("cut_physical")))
+            view.add_row(label(method), *(cell(by_split[s][k]) for s in group for k, _ in COLUMNS))
         out.print(view)
 
 

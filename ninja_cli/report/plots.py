@@ -56,9 +56,16 @@ def _policy(ds: Dataset, cores: CoreSet, path: Path) -> Path:
     return plot_policy(ds, cores, path)
 
 
+def _evaluation(ds: Dataset, path: Path) -> Path:
+    from ninja_cli.report.episode_plots import Evaluation, plot_summary
+
+    return plot_summary(Evaluation(ds), path)
+
+
 PLOTTERS: dict[str, Callable[[Dataset, Path], Path]] = {
     "cores": lambda ds, path: plot_cores(CoreSet(ds), path),
     "demos": _demos,
     "estimator": _needs_cores(_estimator),
     "policy": _needs_cores(_policy),
+    "evaluation": _evaluation,
 }

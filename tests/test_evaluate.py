@@ -1,0 +1,148 @@
+"""`roboninja evaluate` end to end on the tiny trained store: every method in both envs, the
+committed `evaluation` version, Table I files, reuse, resume after a kill, ablations, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ninja_cli.closed_loop import OUTCOMES
+from ninja_cli.config import ImageConfig
+from ninja_cli.models import write_weights
+from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.store import Store, writer
+from ninja_cli.store.runs import RUNS_DIR
+from stages.evaluate import METHODS
+from tests.test_cli import one_line_error
+
+KEYS = {"completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max", "episodes"}
+GEOMETRIC = ("--preset", "tiny", "--env", "geometric")
+
+
+@pytest.fixture()
+def store(trained: tuple[Store, dict], tmp_path: Path) -> Store:
+    """A writable copy of the tiny trained store."""
+    root = tmp_path / "data"
+    shutil.copytree(trained[0].root, root, ignore=shutil.ignore_patterns(RUNS_DIR))
+    return Store(root)
+
+
+def test_every_method_in_the_mpm_env(cli, store: Store, tmp_path: Path) -> None:
+    out = cli.json(
+        "evaluate", "--preset", "tiny", "--env", "mpm", "--split", "eval", "--data-dir", store.root
+    )
+    assert out["env"] == "mpm" and set(out["table"]) == set(METHODS)
+    n_eval = out["table"]["roboninja"]["eval"]["episodes"]
+    for method, by_split in out["table"].items():
+        cells = by_split["eval"]
+        assert set(cells) >= KEYS and cells["episodes"] == n_eval, method
+        assert 0.0 <= cells["cut_mass"] <= 1.0 and 0.0 <= cells["completion"] <= 1.0
+        assert cells["energy_mean"] > 0 and cells["energy_max"] >= cells["energy_mean"]
+    ds = store.open(out["ref"], expect_kind="evaluation")
+    g = ds.group
+    ends = g["meta/episode_ends"][:]
+    assert len(ends) == len(METHODS) * n_eval and ends[-1] == g["data/pose"].shape[0]
+    assert np.isfinite(g["data/energy"][:]).all()
+    assert set(g["meta/outcome"][:]) <= set(range(len(OUTCOMES)))
+    # one estimate before the first move and one after each collision, per episode
+    starts = np.r_[0, ends[:-1]]
+    collisions = [int(g["data/collision"][s:e].sum()) for s, e in zip(starts, ends, strict=True)]
+    per_episode = np.bincount(g["estimate/episode"][:], minlength=len(ends))
+    stops_early = g["meta/outcome"][:] == OUTCOMES.index("collisions")
+    np.testing.assert_array_equal(per_episode, np.array(collisions) + 1 - stops_early)
+    for path in out["tables"]:
+        assert Path(path).is_file()
+    assert json.loads(Path(out["tables"][2]).read_text()) == json.loads(json.dumps(ds.attrs["table"]))
+
+
+def test_geometric_env_reuses_an_identical_evaluation_and_writes_a_report(
+    cli, store: Store, tmp_path: Path
+) -> None:
+    args = ("evaluate", *GEOMETRIC, "--methods", "roboninja,greedy", "--data-dir", store.root)
+    first = cli.json(*args)
+    assert first["table"]["greedy"]["ood"]["energy_mean"] is None  # no energy without material
+    again = cli.json(*args, "--report", tmp_path / "report")
+    assert again["reused"] and again["ref"] == first["ref"] and again["table"] == first["table"]
+    index = Path(again["report"])
+    assert index.is_file() and len(list((index.parent / "episodes").glob("*.html"))) == again["episodes"]
+    text = cli(*args)
+    assert text.exit_code == 0 and "Table I" in text.stdout and "RoboNinja" in text.stdout
+
+
+def _evaluate(root: Path, *extra: str) -> subprocess.Popen:
+    exe = str(Path(sys.executable).with_name("roboninja"))
+    return subprocess.Popen(
+        [
+            exe,
+            "evaluate",
+            *GEOMETRIC,
+            "--methods",
+            "roboninja,non_adaptive,greedy,nn",
+            "--batch",
+            "1",
+            "--data-dir",
+            str(root),
+            "--json",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_a_killed_evaluation_resumes_to_the_same_table(store: Store, tmp_path: Path) -> None:
+    twin = tmp_path / "twin"
+    shutil.copytree(store.root, twin)
+    proc = _evaluate(store.root)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not list((store.root / RUNS_DIR).glob("evaluate-*/*.npz")):
+        assert proc.poll() is None, proc.stderr.read()
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not store.versions("evaluation")
+    resumed = _evaluate(store.root)
+    fresh = _evaluate(twin)
+    out_resumed, out_fresh = (json.loads(p.communicate(timeout=600)[0]) for p in (resumed, fresh))
+    assert out_resumed["resumed"] >= 1 and out_fresh["resumed"] == 0
+    assert out_resumed["table"] == out_fresh["table"]
+    assert not list((store.root / RUNS_DIR).glob("evaluate-*"))  # the run area goes once committed
+
+
+def test_ablation_sweeps_plot_cut_mass_and_collisions(cli, store: Store) -> None:
+    out = cli.json(
+        "evaluate", *GEOMETRIC, "--ablate", "retract-steps", "--split", "eval", "--data-dir", store.root
+    )
+    assert out["values"] == [4, 6, 8, 10, 14, 18] and len(out["results"]) == 6
+    assert all(0.0 <= r["eval"]["cut_mass"] <= 1.0 for r in out["results"])
+    assert Path(out["figure"]).stat().st_size > 10_000 and Path(out["data"]).is_file()
+    assert not store.versions("evaluation")  # sweeps commit nothing
+
+
+def test_bad_inputs_give_one_line_errors(cli, store: Store) -> None:
+    d = ("--data-dir", store.root)
+    one_line_error(
+        cli("evaluate", *GEOMETRIC, "--split", "custom", *d), "no 'custom' cores", "--split eval,ood"
+    )
+    one_line_error(cli("evaluate", *GEOMETRIC, "--methods", "roboninja,magic", *d), "magic")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--env", "lab", *d), "lab")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--ablate", "speed", *d), "--ablate")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--threshold", "1.5", *d), "threshold")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--policy", "estimator@latest", *d), "estimator")
+    # an estimator of another image window than the policies'
+    wide = ImageConfig(resolution=64)
+    with writer(store, "estimator", stage="test", params={}) as w:
+        write_weights(w, UNet(UNetConfig(resolution=64)))
+        w.array("history/train_loss", np.zeros(1))
+        w.array("prior/p_core", np.zeros((64, 64), np.float32))
+        w.attrs.update(training={}, image=wide.__dict__, metrics={}, extra_cores=0)
+    one_line_error(cli("evaluate", *GEOMETRIC, "--methods", "greedy", *d), "64 px", "32 px")
