@@ -146,3 +146,23 @@ def test_bad_inputs_give_one_line_errors(cli, store: Store) -> None:
         w.array("prior/p_core", np.zeros((64, 64), np.float32))
         w.attrs.update(training={}, image=wide.__dict__, metrics={}, extra_cores=0)
     one_line_error(cli("evaluate", *GEOMETRIC, "--methods", "greedy", *d), "64 px", "32 px")
+
+
+def test_imported_cores_are_evaluated_as_the_custom_split(cli, store: Store, tmp_path: Path) -> None:
+    contour = np.array([[0.5, 0.06], [0.5525, 0.06], [0.5525, 0.13], [0.5, 0.13]])
+    core_file = tmp_path / "seed.csv"
+    core_file.write_text("x,y\n" + "\n".join(f"{x},{y}" for x, y in contour))
+    imported = cli.json("import-cores", core_file, "--preset", "tiny", "--data-dir", store.root)
+    out = cli.json(
+        "evaluate",
+        *GEOMETRIC,
+        "--cores",
+        imported["ref"],
+        "--split",
+        "custom",
+        "--methods",
+        "greedy,nn",
+        "--data-dir",
+        store.root,
+    )
+    assert set(out["table"]) == {"greedy", "nn"} and out["table"]["nn"]["custom"]["episodes"] == 1
