@@ -240,7 +240,8 @@ def plot_episode(ev: Evaluation, e: int, cores: CoreSet, path: Path) -> Path:
     episode = ev.episode(e)
     its = iterations(episode.move, episode.collision) or [Iteration(0, 0, 0, False)]
     rows, cols = panel_grid(len(its))
-    title_inches, legend_inches = 0.45, 0.35
+    ncol = min(len(LEGEND), 2 * cols)  # two entries fit under one panel
+    title_inches, legend_inches = 0.45, 0.1 + 0.18 * math.ceil(len(LEGEND) / ncol)
     height = PANEL_INCHES * rows + title_inches + legend_inches
     fig, axes = plt.subplots(rows, cols, figsize=(PANEL_INCHES * cols, height), squeeze=False)
     for k, ax in enumerate(axes.flat):
@@ -255,7 +256,7 @@ def plot_episode(ev: Evaluation, e: int, cores: CoreSet, path: Path) -> Path:
         f" {int(np.sum(episode.collision))} collisions, {len(episode.move)} moves",
         fontsize=9,
     )
-    fig.legend(handles=LEGEND, loc="lower center", ncol=min(len(LEGEND), 3 * cols), fontsize=7, frameon=False)
+    fig.legend(handles=LEGEND, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, legend_inches / height, 1, 1 - title_inches / height), pad=0.4)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=PANEL_DPI)
