@@ -30,6 +30,7 @@ ARCHITECTURES: dict[str, tuple[type, type]] = {
     "unet": (UNet, UNetConfig),
     "policy_cnn": (PolicyNet, PolicyNetConfig),
 }
+RL_ARCHITECTURE = "sb3_sac"  # rebuilt by methods.rl, not here: plots and export take the others
 MODEL_KINDS = ("estimator", "policy")
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -84,6 +85,10 @@ def load_network(ds: Dataset) -> nn.Module:
     if ds.kind not in MODEL_KINDS:
         raise NinjaError(f"{ds.ref} is a '{ds.kind}' dataset, not a model ({', '.join(MODEL_KINDS)})")
     attrs = ds.attrs
+    if attrs["architecture"].get("name") == RL_ARCHITECTURE:
+        raise NinjaError(
+            f"{ds.ref} is the RL baseline's SAC policy; it runs only as the rl method of `roboninja evaluate`"
+        )
     net = build(attrs["architecture"])
     state = {}
     for name in attrs["tensors"]:

@@ -1,9 +1,11 @@
 """`roboninja train`: every stage between cores and deployable models, skipping work already done.
 
-optimize-demos → augment-tolerance (adaptive, non-adaptive) → train-estimator → train-policy
-(adaptive, non-adaptive). A stage whose inputs and parameters match a committed version is
-not run again (like `dvc repro`): its version is reused, so a second identical call does no
-work and an interrupted one picks up where it stopped (each long stage also resumes inside).
+optimize-demos → augment-tolerance (non-adaptive, adaptive) → train-estimator → train-policy
+(non-adaptive, the RL baseline, adaptive). A stage whose inputs and parameters match a
+committed version is not run again (like `dvc repro`): its version is reused, so a second
+identical call does no work and an interrupted one picks up where it stopped (each long
+supervised stage also resumes inside). The adaptive policy is trained last, so on a fresh store
+`policy@latest` is RoboNinja's policy; `roboninja evaluate` picks each method's policy by kind.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from ninja_cli.config import Preset
 from ninja_cli.demos import DemoSet
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.models import check_same_resolution, image_of
-from stages import augment_tolerance, optimize_demos, train_estimator, train_policy
+from stages import augment_tolerance, optimize_demos, train_estimator, train_policy, train_rl
 
 Progress = Callable[..., None]
 
@@ -73,7 +75,7 @@ def run(
         )
     summary = TrainSummary(cores_ds.ref)
 
-    def stage_progress(name: str, done: int, total: int = 6) -> None:
+    def stage_progress(name: str, done: int, total: int = 7) -> None:
         if on_step:
             on_step("roboninja train", done, total, name)
 
@@ -137,8 +139,17 @@ def run(
         if "eval" in est.metrics
         else StageRow("train-estimator", est.ref, est.reused, est.seconds, "eval IoU k=5", None)
     )
-    for i, name in enumerate(("non_adaptive", "adaptive")):
+    for i, name in enumerate(("non_adaptive", "rl", "adaptive")):  # adaptive last: it is `@latest`
         stage_progress(f"train-policy {name}", 4 + i)
+        if name == "rl":
+            rl = train_rl.run(
+                store, cores_ds.ref, est.ref, train_rl.preset_settings(preset), device=device, on_step=on_step
+            )
+            cut = rl.validation.get("eval", {}).get("cut_mass")
+            summary.stages.append(
+                StageRow("train-policy rl", rl.ref, rl.reused, rl.seconds, "eval cut mass", cut)
+            )
+            continue
         pol = train_policy.run(
             store,
             data_refs[name],
@@ -151,6 +162,6 @@ def run(
         summary.stages.append(
             StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
         )
-    stage_progress("done", 6)
+    stage_progress("done", 7)
     summary.seconds = time.perf_counter() - t_all
     return summary

@@ -73,12 +73,15 @@ def test_train_commits_every_model_and_a_second_call_does_no_work(trained: tuple
         "train-estimator",
         "train-policy adaptive",
         "train-policy non_adaptive",
+        "train-policy rl",
     }
     assert not any(row["reused"] for row in first["stages"])
     kinds = {
-        store.open(stages[f"train-policy {k}"]["ref"]).attrs["kind"] for k in ("adaptive", "non_adaptive")
+        store.open(stages[f"train-policy {k}"]["ref"]).attrs["kind"]
+        for k in ("adaptive", "non_adaptive", "rl")
     }
-    assert kinds == {"adaptive", "non_adaptive"}
+    assert kinds == {"adaptive", "non_adaptive", "rl"}
+    assert store.open("policy@latest").attrs["kind"] == "adaptive"  # trained last
     before = {k: store.versions(k) for k in ("demos", "policy-data", "estimator", "policy")}
     t0 = time.monotonic()
     second = cli.json("train", "--preset", "tiny", "--data-dir", store.root)
