@@ -126,13 +126,14 @@ class CuttingPolicy:
         self.image = image
         self.scene = scene
         self.device = torch.device(device)
-        self.bf16 = bf16_pays_off(image)
+        self.bf16: bool | None = None  # None: by image size and batch (`bf16_pays_off`)
 
     @torch.inference_mode()
     def act(self, distance: torch.Tensor, poses: torch.Tensor, tolerance: torch.Tensor) -> torch.Tensor:
         """(B, R, R) distance images, (B, 3) poses, (B,) τ → (B, 2) actions, radians (float32)."""
         x = observe(distance, poses, tolerance, self.image, self.scene)
-        with autocast(self.device, self.bf16):
+        bf16 = bf16_pays_off(self.image, len(poses)) if self.bf16 is None else self.bf16
+        with autocast(self.device, bf16):
             out = self.net(*to_device(x, self.device, torch.channels_last))
         return out.float().cpu()
 

@@ -72,11 +72,12 @@ def to_device(x: Inputs, device: torch.device, memory: torch.memory_format) -> t
     )
 
 
-def bf16_pays_off(image: ImageConfig) -> bool:
-    """Whether the policy's batch-1 inference should autocast to bf16. Measured on this CPU: at
-    256 px bf16 takes 8 ms against 12; at 64 px the network is so small that autocast's per-op
-    casts cost more than they save (2.7 against 2.0 ms), so small images stay float32."""
-    return image.resolution >= 128
+def bf16_pays_off(image: ImageConfig, batch: int = 1) -> bool:
+    """Whether policy inference should autocast to bf16. Measured on this CPU: at 256 px bf16
+    takes 8 ms against 12 (batch 1); at 64 px the network is so small that at batch 1 autocast's
+    per-op casts cost more than they save (6.9 against 4.6 ms, one thread), while a batch of 18
+    (closed-loop evaluation) takes 16.7 against 25.9 ms."""
+    return image.resolution >= 128 or batch >= 4
 
 
 def prepare(net: nn.Module, device: torch.device, channels_last: bool) -> nn.Module:
