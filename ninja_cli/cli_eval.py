@@ -145,15 +145,8 @@ def evaluate(
         tables = _write_tables(summary, store.root / "tables")
         index = _write_report(store, summary.ref, report) if report is not None else None
     if json_out:
-        keys = (
-            "completion",
-            "cut_mass",
-            "collision_ratio",
-            "energy_mean",
-            "energy_max",
-            "cut_physical",
-            "episodes",
-        )
+        from ninja_cli.episode_metrics import TABLE_KEYS as keys
+
         emit_json(
             {
                 "ref": summary.ref,

@@ -31,6 +31,17 @@ METRIC_NAMES = (
 )
 
 
+TABLE_KEYS = (
+    "completion",
+    "cut_mass",
+    "collision_ratio",
+    "energy_mean",
+    "energy_max",
+    "cut_physical",
+    "episodes",
+)
+
+
 def forward_path(start: np.ndarray, poses: np.ndarray, move: np.ndarray) -> np.ndarray:
     """(T + 1, 3) the forward path left after executing moves (retractions pop what they undo)."""
     path = [np.asarray(start, np.float64)]
@@ -79,7 +90,7 @@ def summarize(rows: list[dict[str, float]]) -> dict[str, float | None]:
     """Table I's cell block for a set of episodes: the mean of each metric (None where no
     episode has it: energy in the geometric env), and the count."""
     out: dict[str, float | None] = {}
-    for key in ("completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max", "cut_physical"):
+    for key in TABLE_KEYS[:-1]:
         values = [r[key] for r in rows if np.isfinite(r[key])]
         out[key] = float(np.mean(values)) if values else None
     out["episodes"] = len(rows)

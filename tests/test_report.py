@@ -18,7 +18,9 @@ import numpy as np
 import pytest
 import shapely
 
+from ninja_cli.closed_loop import OUTCOMES
 from ninja_cli.config import Preset, SceneConfig, cores_preset
+from ninja_cli.episode_metrics import METRIC_NAMES
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.raster import rasterize
 from ninja_cli.report.episode_plots import (
@@ -35,17 +37,6 @@ from ninja_cli.store import Dataset, Store, writer
 from stages import gen_cores
 
 METHODS = ["roboninja", "non_adaptive"]
-OUTCOMES = ["complete", "collisions", "energy", "step_cap"]
-METRIC_NAMES = [
-    "completion",
-    "cut_mass",
-    "collision_ratio",
-    "energy_mean",
-    "energy_max",
-    "cut_physical",
-    "collisions",
-    "moves",
-]
 RETRACT_MOVES = 3
 
 
