@@ -216,8 +216,12 @@ def _write_report(store, ref: str, folder: Path) -> Path:
     ds = store.open(ref, expect_kind="evaluation")
     cores = parent_cores(ds)
     assert cores is not None  # its cores were just read
+    # the ablation figures of this env made so far (`--ablate`) join the report
+    ablations = sorted((store.root / "tables").glob(f"ablation-*-{ds.attrs['env']}.png"))
     with progress_bars() as on_step:
-        return write_report(ds, cores, folder, on_step=lambda done, total: on_step("report", done, total))
+        return write_report(
+            ds, cores, folder, ablations, on_step=lambda done, total: on_step("report", done, total)
+        )
 
 
 def _report_ablation(result, folder: Path, json_out: bool) -> None:
