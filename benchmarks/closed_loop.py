@@ -39,7 +39,7 @@ def main() -> None:
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--mpm-batch", type=int, default=4)
     args = parser.parse_args()
-    torch.set_num_threads(1)  # as `roboninja evaluate` runs its jobs
+    print(f"torch threads: {torch.get_num_threads()} (as `roboninja evaluate --workers 1` runs)")
     store = Store(args.data_dir)
     cores = CoreSet(store.open("cores@latest"))
     scene, image = cores.scene, cores.image

@@ -252,7 +252,8 @@ def run_job(
     """Run `method` on a few cores in one batch (in a worker); episodes and metrics as parts."""
     import torch
 
-    torch.set_num_threads(threads)
+    if threads:
+        torch.set_num_threads(threads)
     from ninja_cli.estimation import Estimator
 
     image = image_of(estimator)
@@ -384,9 +385,10 @@ def run(
     indices = [i for s in splits for i in per_split[s]]
     batch = settings.batch or default_batch(env, len(indices), settings.workers)
     estimator_payload = network_payload(models.estimator)
-    # one torch thread per job: the networks are small, and measured here a second thread
-    # competing with another process made each policy call 12× slower (165 vs 14 ms)
-    threads = 1
+    # one torch thread per job when jobs run side by side: measured here, a second thread competing
+    # with another process made each policy call 12× slower (165 vs 14 ms); alone, a job keeps
+    # torch's threads (a geometric episode: 0.095 s with 2 threads against 0.132 with 1)
+    threads = 1 if settings.workers > 1 else 0
 
     def part_key(method: str, core: int) -> str:
         return f"{method}-{models.key(method)}-{core:05d}"

@@ -81,9 +81,9 @@ def preset_settings(preset: Preset) -> RLSettings:
         return RLSettings(steps=300, held_out=1, learning_starts=100, buffer_size=300, batch_size=32)
     if preset is Preset.quick:
         return RLSettings(
-            steps=8000,
+            steps=24_000,
             learning_starts=1000,
-            buffer_size=8000,
+            buffer_size=24_000,
             batch_size=64,
             env=EnvConfig(max_resolution=32),
         )

@@ -91,6 +91,16 @@ def test_straight_cut_past_the_core_terminates_with_its_cut_and_one_unit_of_ener
     assert sum(rewards) == pytest.approx(env.config.reward_scale * (1.0 - 0.05 * 1.0))
 
 
+def test_an_abrupt_rotation_in_the_flesh_fails_on_energy_as_in_the_executor() -> None:
+    env = CuttingEnv([box(0.53, 0.59, 0.025, 0.12)], NoCore(), IMAGE, SCENE)
+    env.reset(seed=0)
+    for _ in range(20):  # straight down, into the flesh
+        _, _, terminated, _, _ = env.step(DOWN)
+        assert not terminated
+    _, _, terminated, truncated, info = env.step(np.array([1.0, 0.0], np.float32))  # blade turns π/2
+    assert terminated and not truncated and info["outcome"] == "energy"
+
+
 def test_step_cap_truncates_without_terminating() -> None:
     env = CuttingEnv([box(0.53, 0.59, 0.025, 0.12)], NoCore(), IMAGE, SCENE, EnvConfig(max_moves=5))
     rewards, terminated, truncated, info = run_straight(env)

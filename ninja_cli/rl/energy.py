@@ -81,8 +81,11 @@ class EnergyModel:
 
     def move(self, start: np.ndarray, end: np.ndarray, scene: SceneConfig) -> float:
         """The energy of one move from pose `start` to pose `end` (3,)."""
-        e = float(features(start, end, scene)[0] @ np.array([self.c0, self.c1, self.c2]))
-        return min(e, self.cap)
+        return min(self.uncapped(start, end, scene), self.cap)
+
+    def uncapped(self, start: np.ndarray, end: np.ndarray, scene: SceneConfig) -> float:
+        """The model's energy before the cap: above the executor's limit, the move fails the episode."""
+        return float(features(start, end, scene)[0] @ np.array([self.c0, self.c1, self.c2]))
 
     def straight_cut(self, scene: SceneConfig) -> float:
         """The energy of cutting straight down from the scene's start until the tip is on the board."""

@@ -19,8 +19,12 @@ geometric scene, on a random train core, under the executor's own collision mech
   reward is multiplied by `reward_scale`, a hyper-parameter of SAC (the SAC paper tunes it per
   task): it sets the reward against SAC's entropy bonus without changing which path is best. At
   quick, one seed each, 10 raised the held-out cut mass from 0.26 to 0.37 over 1.
-- terminated: the tip reached the board, or the collision after `max_collisions`; truncated:
-  `max_moves` executed moves (retractions included), as the executor counts them.
+- terminated: the tip reached the board, the collision after `max_collisions`, or a move whose
+  stand-in energy exceeds the executor's limit (3.0; the stand-in is capped there in the reward):
+  the executor's three end causes, so jitter that would fail an MPM evaluation fails here too
+  (without this rule, SAC trained to 24 000 steps rotated the blade abruptly and every one of its
+  MPM episodes failed on energy); truncated: `max_moves` executed moves (retractions included),
+  as the executor counts them.
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ class EnvConfig:
     threshold: float = _LOOP.threshold  # S_thr
     retract_steps: int = _LOOP.retract_steps  # R_dis
     max_collisions: int = _LOOP.max_collisions
+    energy_limit: float = _LOOP.energy_limit
     max_moves: int = 200  # below the executor's 300: straight down takes 48, a demo ~60
     energy_weight: float = 0.05  # η, the paper's grid-search optimum
     max_resolution: int = 64  # observations larger than this are average-pooled down to it
@@ -75,7 +80,7 @@ class CuttingEnv(gym.Env):
 
     `reset(options={"core": i})` picks core i instead. `info` carries the core, the cut mass and
     energy so far, the collisions, the executed moves and, at the end, the outcome (the
-    executor's names: complete, collisions, step_cap).
+    executor's names: complete, collisions, energy, step_cap).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's class attribute)
@@ -131,9 +136,12 @@ class CuttingEnv(gym.Env):
             pose[None], target[None], self.cores[self._core : self._core + 1], self.scene
         )
         cut_before, energy_before = self._cut, self._energy
+        burnt = self.energy.uncapped(pose, target, self.scene) > self.config.energy_limit
         self._execute(target)
         outcome = ""
-        if hit[0]:
+        if burnt:
+            outcome = "energy"
+        elif hit[0]:
             self._collisions += 1
             self._contacts.append(contact[0])
             if self._collisions > self.config.max_collisions:
