@@ -73,10 +73,11 @@ class RLSettings:
 
 
 def preset_settings(preset: Preset) -> RLSettings:
-    """tiny: a few hundred steps (tests). quick: sized for 5 minutes on the 2-core CPU (measured,
-    loaded: 8 000 steps in 295 s; at 64 px and batch 128 they would take ~20 min), so it sees 32 px
-    images, and it is far from the paper's budget (not stated; SAC from pixels usually takes 10⁵+
-    steps). paper: 3 seeds, best kept, 64 px."""
+    """tiny: a few hundred steps (tests). quick: 24 000 steps at 32 px, ~15 minutes on the 2-core
+    CPU (1 000 s measured while other work shared it). At 8 000 steps SAC had only learned one
+    path far from every core (cut 0.28, docs/benchmarks.md); 24 000 reach the paper's RL shape. At
+    64 px and batch 128 a step costs ~3× more. Far from the paper's budget (not stated; SAC from
+    pixels usually takes 10⁵+ steps). paper: 3 seeds, best kept, 64 px."""
     if preset is Preset.tiny:
         return RLSettings(steps=300, held_out=1, learning_starts=100, buffer_size=300, batch_size=32)
     if preset is Preset.quick:
