@@ -31,15 +31,7 @@ METRIC_NAMES = (
 )
 
 
-TABLE_KEYS = (
-    "completion",
-    "cut_mass",
-    "collision_ratio",
-    "energy_mean",
-    "energy_max",
-    "cut_physical",
-    "episodes",
-)
+TABLE_KEYS = (*METRIC_NAMES[:6], "episodes")  # a Table I cell block: the means, and the count
 
 
 def forward_path(start: np.ndarray, poses: np.ndarray, move: np.ndarray) -> np.ndarray:
