@@ -6,7 +6,8 @@ the quick preset, and the inference cost of one control step (estimator + policy
 
 Training goes through the CLI exactly as a user runs it (`--json`); the quality bar of the
 learning issue is printed next to each number. Inference is timed for the quick (64 px) and
-paper (256 px) networks, bf16 autocast against float32 in the same run (the ratio).
+paper (256 px) networks, bf16 autocast against float32 in the same run (the ratio). Where bf16
+is emulated (no bf16 units) "as shipped" is float32 and the bf16 column shows what it would cost.
 """
 
 from __future__ import annotations
@@ -22,21 +23,21 @@ import numpy as np
 import torch
 
 from ninja_cli import images
-from ninja_cli.config import ImageConfig, SceneConfig
+from ninja_cli.config import ImageConfig, Precision, SceneConfig
 from ninja_cli.estimation import Estimator
 from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.nets.precision import cpu_info, resolve
 from ninja_cli.nets.unet import UNet, UNetConfig
 from ninja_cli.policy_learning import CuttingPolicy
 
 
-def control_step_ms(resolution: int, bf16: bool | None, repeats: int = 50) -> float:
-    """Median ms of one control step: collision map → estimator → mask → distance → policy.
-    `bf16` None keeps each network's own choice (`Estimator`, `CuttingPolicy`)."""
+def control_step_ms(resolution: int, precision: Precision, repeats: int = 50) -> float:
+    """Median ms of one control step: collision map → estimator → mask → distance → policy."""
     image = ImageConfig(resolution=resolution)
-    estimator = Estimator(UNet(UNetConfig(resolution=resolution)), image)
-    policy = CuttingPolicy(PolicyNet(PolicyNetConfig(resolution=resolution)), image, SceneConfig())
-    if bf16 is not None:
-        estimator.bf16 = policy.bf16 = bf16
+    estimator = Estimator(UNet(UNetConfig(resolution=resolution)), image, precision=precision)
+    policy = CuttingPolicy(
+        PolicyNet(PolicyNetConfig(resolution=resolution)), image, SceneConfig(), precision=precision
+    )
     points = np.array([[0.47, 0.12], [0.48, 0.09]])
     pose = torch.tensor([[0.47, 0.15, 0.1]])
     tau = torch.tensor([0.005])
@@ -54,10 +55,10 @@ def control_step_ms(resolution: int, bf16: bool | None, repeats: int = 50) -> fl
 def inference() -> dict:
     rows = {}
     for resolution, budget in ((64, 5.0), (256, 40.0)):
-        own, bf16, fp32 = (control_step_ms(resolution, b) for b in (None, True, False))
+        own, bf16, fp32 = (control_step_ms(resolution, Precision(p)) for p in ("auto", "bf16", "fp32"))
         rows[resolution] = {"ms": own, "bf16_ms": bf16, "fp32_ms": fp32, "budget_ms": budget}
         print(
-            f"control step {resolution} px: {own:.2f} ms as shipped (budget {budget} ms); all bf16 "
+            f"control step {resolution} px: {own:.2f} ms as shipped (budget {budget} ms); bf16 "
             f"{bf16:.2f} ms, all fp32 {fp32:.2f} ms (fp32/shipped {fp32 / own:.2f})"
         )
     return rows
@@ -102,7 +103,8 @@ def numerics(data_dir: str, steps: int = 300) -> None:
         result = {}
         for bf16 in (False, True):
             torch.manual_seed(0)
-            config = TrainConfig(epochs=3, steps_per_epoch=steps // 3, batch_size=batch, bf16=bf16)
+            precision = "bf16" if bf16 else "fp32"
+            config = TrainConfig(epochs=3, steps_per_epoch=steps // 3, batch_size=batch, precision=precision)
             config = dataclasses.replace(config, channels_last=True)
             t0 = time.perf_counter()
             history = fit(make_net(), config, make_batch, loss, device=torch.device("cpu"))
@@ -214,6 +216,7 @@ def main() -> None:
     if args.state_ablation:
         state_ablation(args.data_dir)
         return
+    print(f"CPU: {cpu_info().describe()}; auto → {resolve('auto').value}")
     inference()
     if not args.inference_only:
         training(args.data_dir)

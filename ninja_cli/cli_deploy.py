@@ -11,9 +11,10 @@ import typer
 from rich import box
 from rich.table import Table
 
+from ninja_cli.config import Precision
 from ninja_cli.console import emit_json, err, out, user_errors
 from ninja_cli.errors import ConfigError, NinjaError
-from ninja_cli.options import DataDir, JsonOut, open_store, replace_checked
+from ninja_cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
 
 
 def _host_port(text: str) -> tuple[str, int]:
@@ -123,6 +124,7 @@ def deploy(
             "--yes-move-the-robot", help="Required to move the real arm (--robot ur5 without --dry-run)."
         ),
     ] = False,
+    precision: PrecisionOpt = Precision.auto,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -156,7 +158,17 @@ def deploy(
         cores_ref = cores if cores is not None else ("cores@latest" if robot == "sim" else None)
         if dry_run:
             _dry_run(
-                store, cfg, cores_ref, _indices(index), method, estimator, policy, cut_angles, loop, json_out
+                store,
+                cfg,
+                cores_ref,
+                _indices(index),
+                method,
+                estimator,
+                policy,
+                cut_angles,
+                loop,
+                precision,
+                json_out,
             )
             return
         from ninja_cli.config import SceneConfig
@@ -183,6 +195,7 @@ def deploy(
                 policy_ref=policy,
                 world=world,
                 loop=loop,
+                precision=precision,
                 on_move=on_move,
             )
         except stage.DeployStopped as e:
@@ -231,14 +244,23 @@ def _report(summary: Any, json_out: bool) -> None:
         )
 
 
-def _dry_run(store, cfg, cores_ref, indices, method, estimator, policy, angles, loop, json_out) -> None:
+def _dry_run(
+    store, cfg, cores_ref, indices, method, estimator, policy, angles, loop, precision, json_out
+) -> None:
     from ninja_cli.config import SceneConfig
+    from ninja_cli.nets.precision import resolve
     from stages import deploy as stage
 
     core_set, chosen, contours = stage._contours(store, cores_ref, indices, None)
     scene = core_set.scene if core_set is not None else SceneConfig()
     _, _, the_method, estimate = stage.load_policy(
-        store, method, estimator, policy, core_set.image if core_set is not None else None, scene
+        store,
+        method,
+        estimator,
+        policy,
+        core_set.image if core_set is not None else None,
+        scene,
+        resolve(precision, "cpu"),
     )
     plans = stage.plan(cfg, scene, the_method, estimate, contours[0], angles, loop)
     outside = [(p.angle, i) for p in plans for i in np.nonzero(~p.inside)[0]]

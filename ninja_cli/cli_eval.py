@@ -9,11 +9,11 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ninja_cli.config import Preset
+from ninja_cli.config import Precision, Preset
 from ninja_cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError
 from ninja_cli.executors import Executor
-from ninja_cli.options import DataDir, JsonOut, open_store, replace_checked
+from ninja_cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
 
 ABLATE_CHOICES = ("threshold", "tolerance-increment", "retract-steps")
 
@@ -84,6 +84,7 @@ def evaluate(
             help="Instead of Table I, sweep one parameter of RoboNinja: threshold, tolerance-increment or retract-steps."
         ),
     ] = None,
+    precision: PrecisionOpt = Precision.auto,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -124,6 +125,7 @@ def evaluate(
                     estimator_ref=estimator,
                     policy_ref=policy,
                     loop=loop,
+                    precision=precision,
                     on_step=on_step,
                 )
             _report_ablation(result, store.root / "tables", json_out)
@@ -140,6 +142,7 @@ def evaluate(
                 estimator_ref=estimator,
                 policy_ref=policy,
                 loop=loop,
+                precision=precision,
                 on_step=on_step,
             )
         tables = _write_tables(summary, store.root / "tables")

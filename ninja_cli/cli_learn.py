@@ -9,11 +9,11 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.table import Table
 
-from ninja_cli.config import Preset
+from ninja_cli.config import Precision, Preset
 from ninja_cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError
 from ninja_cli.executors import Executor
-from ninja_cli.options import DataDir, JsonOut, open_store, replace_checked
+from ninja_cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
 
 if TYPE_CHECKING:  # torch and the store load only when a command runs
     import torch
@@ -98,6 +98,7 @@ def train_estimator(
     resume: ResumeOpt = True,
     tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = Precision.auto,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -109,7 +110,9 @@ def train_estimator(
     from stages import train_estimator as stage
 
     with user_errors():
-        settings = _checked(lambda: stage.with_overrides(stage.preset_settings(preset), epochs, extra_cores))
+        settings = _checked(
+            lambda: stage.with_overrides(stage.preset_settings(preset), epochs, extra_cores, precision)
+        )
         with progress_bars() as on_step:
             summary = stage.run(
                 open_store(data_dir),
@@ -181,6 +184,7 @@ def train_policy(
     resume: ResumeOpt = True,
     tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = Precision.auto,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -206,7 +210,16 @@ def train_policy(
                 raise ConfigError(
                     f"{', '.join(given)} {verb} to the adaptive and non_adaptive kinds, not to --kind rl"
                 )
-            _train_rl(cores, estimator, seed, preset, resolve_device(device), open_store(data_dir), json_out)
+            _train_rl(
+                cores,
+                estimator,
+                seed,
+                preset,
+                resolve_device(device),
+                precision,
+                open_store(data_dir),
+                json_out,
+            )
             return
         given = [
             name
@@ -220,7 +233,7 @@ def train_policy(
 
         store = open_store(data_dir)
         data_ref = _policy_data(store, data, kind.value if kind else None)
-        settings = _checked(lambda: stage.with_overrides(stage.preset_settings(preset), epochs))
+        settings = _checked(lambda: stage.with_overrides(stage.preset_settings(preset), epochs, precision))
         with progress_bars() as on_step:
             summary = stage.run(
                 store,
@@ -286,6 +299,7 @@ def _train_rl(
     seed: int | None,
     preset: Preset,
     device: torch.device,
+    precision: Precision,
     store: Store,
     json_out: bool,
 ) -> None:
@@ -300,6 +314,7 @@ def _train_rl(
             estimator or "estimator@latest",
             settings,
             device=device,
+            precision=precision,
             on_step=on_step,
         )
     if json_out:
@@ -350,6 +365,7 @@ def train(
     ] = None,
     tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
+    precision: PrecisionOpt = Precision.auto,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
@@ -376,6 +392,7 @@ def train(
                 preset,
                 settings,
                 device=resolve_device(device),
+                precision=precision,
                 estimator_ref=estimator,
                 tensorboard=tensorboard,
                 on_step=on_step,

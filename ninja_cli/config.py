@@ -19,6 +19,14 @@ class Preset(str, Enum):
     paper = "paper"
 
 
+class Precision(str, Enum):
+    """The networks' float format; `auto` resolves per machine (`ninja_cli.nets.precision`)."""
+
+    auto = "auto"
+    fp32 = "fp32"
+    bf16 = "bf16"
+
+
 class Units(str, Enum):
     """Units of the coordinates in a user's file."""
 

@@ -20,6 +20,7 @@ from ninja_cli import images
 from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.geometry.raster import pixel_centres
 from ninja_cli.nets.layers import folded_for_inference
+from ninja_cli.nets.precision import Precision, resolve
 from ninja_cli.nets.training import autocast, prepare
 
 MAX_POINTS = 9  # k ∈ [0, 9] collision points per sample (the paper's range)
@@ -83,17 +84,24 @@ def bce_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 class Estimator:
     """A trained U-Net and the image window it reads: collision maps in, P(core) out."""
 
-    def __init__(self, net: nn.Module, image: ImageConfig, device: torch.device | str = "cpu") -> None:
+    def __init__(
+        self,
+        net: nn.Module,
+        image: ImageConfig,
+        device: torch.device | str = "cpu",
+        precision: Precision | str = Precision.auto,
+    ) -> None:
         self.net = prepare(folded_for_inference(net), torch.device(device), channels_last=True)
         self.image = image
         self.device = torch.device(device)
-        self.bf16 = True  # measured faster at 64 px too (batch 1: 1.8 vs 2.8 ms)
+        # where bf16 has units it was measured faster at 64 px too (batch 1: 1.8 vs 2.8 ms)
+        self.precision = resolve(precision, self.device)
 
     @torch.inference_mode()
     def probability(self, maps: torch.Tensor) -> torch.Tensor:
         """(B, R, R) collision maps → (B, R, R) P(core), float32."""
         x = maps[:, None].to(self.device).contiguous(memory_format=torch.channels_last)
-        with autocast(self.device, self.bf16):
+        with autocast(self.device, self.precision is Precision.bf16):
             logits = self.net(x)
         return torch.sigmoid(logits.float())[:, 0]
 

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Annotated, TypeVar
 
 import typer
 
+from ninja_cli.config import Precision
 from ninja_cli.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -25,6 +26,13 @@ DataDir = Annotated[
     ),
 ]
 JsonOut = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
+PrecisionOpt = Annotated[
+    Precision,
+    typer.Option(
+        help="Network arithmetic: auto (bf16 only where this machine has bf16 units and it measures "
+        "faster; float32 otherwise), fp32, or bf16 (emulated, ~20-40x slower, on CPUs without bf16 units)."
+    ),
+]
 
 
 def open_store(data_dir: Path | None) -> Store:

@@ -18,6 +18,7 @@ from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.control import kinematic
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.nets.layers import folded_for_inference
+from ninja_cli.nets.precision import Precision, resolve
 from ninja_cli.nets.training import autocast, bf16_pays_off, prepare, to_device
 from ninja_cli.objectives import geometric_cut_ratio
 
@@ -103,14 +104,15 @@ def validation_loss(
     scene: SceneConfig,
     device: torch.device,
     max_rows: int = 2048,
+    precision: Precision | str = Precision.auto,
 ) -> float:
     """Mean MSE over (at most `max_rows`, evenly spaced) held-out rows: no randomness."""
     if len(rows) > max_rows:
         rows = rows[torch.linspace(0, len(rows) - 1, max_rows).long()]
-    total = 0.0
+    total, bf16 = 0.0, resolve(precision, device) is Precision.bf16
     for start in range(0, len(rows), 512):
         x, y = data.inputs(rows[start : start + 512], image, scene)
-        with autocast(device, True):
+        with autocast(device, bf16):
             pred = net(*to_device(x, device, torch.channels_last))
         total += float(nn.functional.mse_loss(pred.float().cpu(), y, reduction="sum")) / 2
     return total / max(1, len(rows))
@@ -120,19 +122,24 @@ class CuttingPolicy:
     """A trained policy network and its image window: observation parts in, (θ_k, θ_v) out."""
 
     def __init__(
-        self, net: nn.Module, image: ImageConfig, scene: SceneConfig, device: torch.device | str = "cpu"
+        self,
+        net: nn.Module,
+        image: ImageConfig,
+        scene: SceneConfig,
+        device: torch.device | str = "cpu",
+        precision: Precision | str = Precision.auto,
     ) -> None:
         self.net = prepare(folded_for_inference(net), torch.device(device), channels_last=True)
         self.image = image
         self.scene = scene
         self.device = torch.device(device)
-        self.bf16: bool | None = None  # None: by image size and batch (`bf16_pays_off`)
+        self.precision = resolve(precision, self.device)  # bf16: at the sizes it pays (`bf16_pays_off`)
 
     @torch.inference_mode()
     def act(self, distance: torch.Tensor, poses: torch.Tensor, tolerance: torch.Tensor) -> torch.Tensor:
         """(B, R, R) distance images, (B, 3) poses, (B,) τ → (B, 2) actions, radians (float32)."""
         x = observe(distance, poses, tolerance, self.image, self.scene)
-        bf16 = bf16_pays_off(self.image, len(poses)) if self.bf16 is None else self.bf16
+        bf16 = self.precision is Precision.bf16 and bf16_pays_off(self.image, len(poses))
         with autocast(self.device, bf16):
             out = self.net(*to_device(x, self.device, torch.channels_last))
         return out.float().cpu()

@@ -28,6 +28,7 @@ from ninja_cli.errors import ConfigError, NinjaError
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.hardware.calibration import DeployConfig, Transform, Workspace
 from ninja_cli.models import image_of, network_from_payload, network_payload
+from ninja_cli.nets.precision import Precision, resolve
 from ninja_cli.store import Store, writer
 from stages.evaluate import build_method, method_payload, resolve_models, write_episodes
 
@@ -165,9 +166,15 @@ def _contours(
 
 
 def load_policy(
-    store: Store, method: str, estimator_ref: str, policy_ref: str | None, image_of_cores, scene: SceneConfig
+    store: Store,
+    method: str,
+    estimator_ref: str,
+    policy_ref: str | None,
+    image_of_cores,
+    scene: SceneConfig,
+    precision: Precision = Precision.fp32,
 ):
-    """The method and the batched estimator, as `evaluate` builds them."""
+    """The method and the batched estimator, as `evaluate` builds them (`precision` resolved)."""
     from ninja_cli.estimation import Estimator
 
     if method not in DEPLOY_METHODS:
@@ -182,8 +189,8 @@ def load_policy(
         image_of_cores = image_of(store.open(estimator_ref, expect_kind="estimator").attrs)
     models = resolve_models(store, [method], estimator_ref, policy_ref, image_of_cores)
     image = image_of(models.estimator.attrs)
-    est = Estimator(network_from_payload(network_payload(models.estimator)), image)
-    built = build_method(method, method_payload(method, models), models.key(method), image, scene)
+    est = Estimator(network_from_payload(network_payload(models.estimator)), image, precision=precision)
+    built = build_method(method, method_payload(method, models), models.key(method), image, scene, precision)
     return models, image, built, estimator_fn(est, image)
 
 
@@ -202,6 +209,7 @@ def run(
     policy_ref: str | None = None,
     world: str = "geometric",
     loop: LoopConfig | None = None,
+    precision: Precision | str = Precision.auto,
     on_move: Callable[[str, int], None] | None = None,
 ) -> DeploySummary:
     """Cut each chosen core at each angle; commit a `runs` version even when a stop ends it early.
@@ -220,8 +228,9 @@ def run(
     cores, chosen, contours = _contours(store, cores_ref, indices, split)
     scene = cores.scene if cores is not None else SceneConfig()
     check_floor(config, scene)
+    used = resolve(precision, "cpu")
     models, image, the_method, estimate = load_policy(
-        store, method, estimator_ref, policy_ref, cores.image if cores is not None else None, scene
+        store, method, estimator_ref, policy_ref, cores.image if cores is not None else None, scene, used
     )
     world_env = None
     if robot == "sim" and world == "mpm":
@@ -271,7 +280,7 @@ def run(
         controller.close()
         torch.set_num_threads(threads)
     summary = _commit(
-        store, robot, world, config, cuts, models, cores, chosen, angles, loop, image, scene, method
+        store, robot, world, config, cuts, models, cores, chosen, angles, loop, image, scene, method, used
     )
     summary.seconds = time.perf_counter() - t0
     if failure:
@@ -329,7 +338,7 @@ def _stack(rows: list[np.ndarray], shape: tuple[int, ...], dtype) -> np.ndarray:
 
 
 def _commit(
-    store, robot, world, config, cuts, models, cores, chosen, angles, loop, image, scene, method
+    store, robot, world, config, cuts, models, cores, chosen, angles, loop, image, scene, method, precision
 ) -> DeploySummary:
     if not cuts:
         return DeploySummary("", robot, None, None, None, "no cut ran")
@@ -343,6 +352,7 @@ def _commit(
         "angles": angles,
         "config": config.to_dict(),
         "loop": to_params(loop),
+        "precision": precision.value,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),  # every run is its own version, even a repeat
     }
     sensor_keys = ("t_recv", "seq", "t_sent", "raw", "value", "armed", "collision")

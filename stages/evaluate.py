@@ -26,6 +26,7 @@ from ninja_cli.errors import NinjaError
 from ninja_cli.executors import Executor, run_jobs
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.models import check_same_resolution, image_of, network_from_payload, network_payload
+from ninja_cli.nets.precision import Precision, described, resolve
 from ninja_cli.sim.config import SimConfig, sim_preset
 from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.refs import Ref
@@ -199,13 +200,24 @@ def _cached(key: tuple, make: Callable[[], Any]) -> Any:
     return _CACHE[key]
 
 
-def build_method(method: str, payload: dict[str, Any], key: str, image, scene: SceneConfig) -> Any:
+def build_method(
+    method: str,
+    payload: dict[str, Any],
+    key: str,
+    image,
+    scene: SceneConfig,
+    precision: Precision = Precision.fp32,
+) -> Any:
+    """`precision` is the learned policies' inference format (already resolved: workers never measure)."""
+
     def make() -> Any:
         if method in ("roboninja", "non_adaptive"):
             from ninja_cli.methods.learned import PolicyMethod
             from ninja_cli.policy_learning import CuttingPolicy
 
-            policy = CuttingPolicy(network_from_payload(payload["network"]), image, scene)
+            policy = CuttingPolicy(
+                network_from_payload(payload["network"]), image, scene, precision=precision
+            )
             return PolicyMethod(policy, method, adaptive=method == "roboninja")
         if method == "rl":
             from ninja_cli.methods.rl import RLMethod
@@ -219,7 +231,7 @@ def build_method(method: str, payload: dict[str, Any], key: str, image, scene: S
 
         return NNMethod.from_arrays(payload, scene)
 
-    return _cached(("method", method, key), make)
+    return _cached(("method", method, key, precision), make)
 
 
 def build_env(env: str, sim: SimConfig | None, batch: int, scene: SceneConfig) -> Any:
@@ -247,6 +259,7 @@ def run_job(
     loop: LoopConfig,
     scene: SceneConfig,
     threads: int,
+    precision: Precision = Precision.fp32,
     progress: Any = None,
 ) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
     """Run `method` on a few cores in one batch (in a worker); episodes and metrics as parts."""
@@ -257,8 +270,11 @@ def run_job(
     from ninja_cli.estimation import Estimator
 
     image = image_of(estimator)
-    est = _cached(("estimator", estimator["hash"]), lambda: Estimator(network_from_payload(estimator), image))
-    the_method = build_method(method, payload, method_key, image, scene)
+    est = _cached(
+        ("estimator", estimator["hash"], precision),
+        lambda: Estimator(network_from_payload(estimator), image, precision=precision),
+    )
+    the_method = build_method(method, payload, method_key, image, scene, precision)
     the_env = build_env(env, sim, batch, scene)
 
     def on_move(moves: int, finished: int) -> None:
@@ -329,13 +345,16 @@ def run(
     estimator_ref: str = "estimator@latest",
     policy_ref: str | None = None,
     loop: LoopConfig | None = None,
+    precision: Precision | str = Precision.auto,
     on_step: Progress | None = None,
     commit: bool = True,
 ) -> EvaluationSummary:
     """Evaluate `methods` on the cores of `splits` and commit an `evaluation` version (unless
     `commit` is False, for ablation sweeps). An identical committed evaluation (same models,
-    cores, env and parameters, however it was scheduled) is reused, not rerun."""
+    cores, env and parameters, however it was scheduled) is reused, not rerun. `precision`: the
+    networks' inference format (it can flip a near-tie action, so it is part of the identity)."""
     t0 = time.perf_counter()
+    used = resolve(precision, "cpu")
     loop = loop or LoopConfig()
     if env not in ENVS:
         raise NinjaError(f"unknown env {env!r}; choose from {', '.join(ENVS)}")
@@ -352,6 +371,7 @@ def run(
         "preset": preset.value,
         "sim": to_params(sim) if sim is not None else None,
         "loop": to_params(loop),
+        "precision": used.value,
     }
     parents = [cores_ds, models.estimator, *models.policies.values()]
     if models.nn_demos is not None:
@@ -379,6 +399,7 @@ def run(
         "sim": to_params(sim) if sim is not None else None,
         "loop": to_params(loop),
         "scene": to_params(scene),
+        "precision": used.value,
     }
     run_dir = RunDir(store, "evaluate", identity)
     done = run_dir.done()
@@ -414,6 +435,7 @@ def run(
                     "loop": loop,
                     "scene": scene,
                     "threads": threads,
+                    "precision": used,
                 }
             )
     finished = resumed
@@ -464,6 +486,7 @@ def run(
             write_evaluation(
                 w, results, split_of, splits, methods, env, table, cores, scene, loop, run_params
             )
+            w.attrs.update(precision=described(used, precision, "cpu"))
         assert w.dataset is not None
         summary.ref = w.dataset.ref
         run_dir.remove()
@@ -549,6 +572,7 @@ def ablate(
     estimator_ref: str = "estimator@latest",
     policy_ref: str | None = None,
     loop: LoopConfig | None = None,
+    precision: Precision | str = Precision.auto,
     on_step: Progress | None = None,
 ) -> AblationSummary:
     """RoboNinja with one loop parameter swept over the paper's range (Fig. 10); every other
@@ -575,6 +599,7 @@ def ablate(
             estimator_ref=estimator_ref,
             policy_ref=policy_ref,
             loop=point,
+            precision=precision,
             on_step=on_step,
             commit=False,
         )

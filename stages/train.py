@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from ninja_cli.augment import AugmentConfig
-from ninja_cli.config import Preset
+from ninja_cli.config import Precision, Preset
 from ninja_cli.demos import DemoSet
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.models import check_same_resolution, image_of
@@ -58,12 +58,13 @@ def run(
     demo_settings: optimize_demos.RunSettings,
     *,
     device: torch.device,
+    precision: Precision = Precision.auto,
     estimator_ref: str | None = None,
     tensorboard: Path | None = None,
     on_step: Progress | None = None,
 ) -> TrainSummary:
     """`estimator_ref`: use this estimator instead of training one (it must read the cores'
-    image size, which is also the policies')."""
+    image size, which is also the policies'). `precision`: every network's, trained and used."""
     t_all = time.perf_counter()
     cores_ds = store.open(cores_ref, expect_kind="cores")
     cores = CoreSet(cores_ds)
@@ -122,7 +123,7 @@ def run(
         est = train_estimator.run(
             store,
             cores_ds.ref,
-            train_estimator.preset_settings(preset),
+            train_estimator.with_overrides(train_estimator.preset_settings(preset), None, None, precision),
             device=device,
             tensorboard=tensorboard,
             on_step=on_step,
@@ -143,7 +144,13 @@ def run(
         stage_progress(f"train-policy {name}", 4 + i)
         if name == "rl":
             rl = train_rl.run(
-                store, cores_ds.ref, est.ref, train_rl.preset_settings(preset), device=device, on_step=on_step
+                store,
+                cores_ds.ref,
+                est.ref,
+                train_rl.preset_settings(preset),
+                device=device,
+                precision=precision,
+                on_step=on_step,
             )
             cut = rl.validation.get("eval", {}).get("cut_mass")
             summary.stages.append(
@@ -153,7 +160,7 @@ def run(
         pol = train_policy.run(
             store,
             data_refs[name],
-            train_policy.preset_settings(preset),
+            train_policy.with_overrides(train_policy.preset_settings(preset), None, precision),
             device=device,
             tensorboard=tensorboard,
             on_step=on_step,

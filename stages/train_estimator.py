@@ -24,8 +24,9 @@ from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.geometry.shapes import IN_DISTRIBUTION
 from ninja_cli.models import write_weights
+from ninja_cli.nets.precision import Precision, described
 from ninja_cli.nets.tensorboard import epoch_log
-from ninja_cli.nets.training import TrainConfig, fit
+from ninja_cli.nets.training import TrainConfig, fit, resolved
 from ninja_cli.nets.unet import UNet, UNetConfig
 from ninja_cli.store import Store, writer
 from ninja_cli.store.runs import RunDir
@@ -118,6 +119,8 @@ def run(
     on_step: Progress | None = None,
 ) -> EstimatorSummary:
     t0 = time.perf_counter()
+    requested = settings.train.precision
+    settings = dataclasses.replace(settings, train=resolved(settings.train, device))
     cores_ds = store.open(cores_ref, expect_kind="cores")
     cores = CoreSet(cores_ds)
     cores.train_indices()  # a user error, before any work, for sets without one
@@ -155,7 +158,7 @@ def run(
             on_epoch=epoch_done,
             on_step=(lambda done, total: on_step("estimator steps", done, total)) if on_step else None,
         )
-    estimator = estimation.Estimator(net, image, device)
+    estimator = estimation.Estimator(net, image, device, settings.train.precision)
     prior = pool.masks.mean(0)
     metrics = measure(estimator, cores, prior)
     with writer(store, "estimator", stage=STAGE, params=params, parents=[cores_ds]) as w:
@@ -164,6 +167,7 @@ def run(
         w.array("prior/p_core", prior.numpy().astype(np.float32))
         w.attrs.update(
             training=asdict(settings.train),
+            precision=described(estimator.precision, requested, device),
             image=asdict(image),
             metrics=metrics,
             extra_cores=settings.extra_cores,
@@ -176,9 +180,13 @@ def run(
 
 
 def with_overrides(
-    settings: EstimatorSettings, epochs: int | None, extra_cores: int | None
+    settings: EstimatorSettings,
+    epochs: int | None,
+    extra_cores: int | None,
+    precision: Precision | None = None,
 ) -> EstimatorSettings:
-    train = dataclasses.replace(settings.train, epochs=epochs) if epochs is not None else settings.train
+    changes = {"epochs": epochs, "precision": precision.value if precision else None}
+    train = dataclasses.replace(settings.train, **{k: v for k, v in changes.items() if v is not None})
     return dataclasses.replace(
         settings, train=train, extra_cores=settings.extra_cores if extra_cores is None else extra_cores
     )

@@ -22,8 +22,9 @@ from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.models import image_of, write_weights
 from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.nets.precision import Precision, described
 from ninja_cli.nets.tensorboard import epoch_log
-from ninja_cli.nets.training import TrainConfig, fit
+from ninja_cli.nets.training import TrainConfig, fit, resolved
 from ninja_cli.store import Store, writer
 from ninja_cli.store.refs import Ref
 from ninja_cli.store.runs import RunDir
@@ -74,6 +75,8 @@ def run(
     on_step: Progress | None = None,
 ) -> PolicySummary:
     t0 = time.perf_counter()
+    requested = settings.train.precision
+    settings = dataclasses.replace(settings, train=resolved(settings.train, device))
     data_ds = store.open(data_ref, expect_kind="policy-data")
     parent = next((p for p in data_ds.attrs["parents"] if p["kind"] == "cores"), None)
     if parent is None:
@@ -110,6 +113,12 @@ def run(
             info = f"loss {losses['train']:.4f}" + (f" val {losses['val']:.4f}" if "val" in losses else "")
             on_step(f"{kind} policy epochs", epoch, epochs, info)
 
+    def validate(n: torch.nn.Module) -> float:
+        precision = settings.train.precision
+        return policy_learning.validation_loss(
+            n, data, val_rows, image, cores.scene, device, precision=precision
+        )
+
     with epoch_log(tensorboard, f"{STAGE}-{run_dir.run_id}") as log:
         history = fit(
             net,
@@ -118,15 +127,11 @@ def run(
             policy_learning.mse_loss,
             device=device,
             checkpoint=checkpoint,
-            validate=(
-                (lambda n: policy_learning.validation_loss(n, data, val_rows, image, cores.scene, device))
-                if len(val_rows)
-                else None
-            ),
+            validate=validate if len(val_rows) else None,
             on_epoch=epoch_done,
             on_step=(lambda done, total: on_step(f"{kind} policy steps", done, total)) if on_step else None,
         )
-    policy = policy_learning.CuttingPolicy(net, image, cores.scene, device)
+    policy = policy_learning.CuttingPolicy(net, image, cores.scene, device, settings.train.precision)
     validation = {
         split: policy_learning.validate(policy, cores, cores.indices(split), cores.scene)
         for split in ("eval", "ood")
@@ -138,6 +143,7 @@ def run(
         w.array("history/val_loss", np.asarray(history.val_loss, np.float64))
         w.attrs.update(
             training=asdict(settings.train),
+            precision=described(policy.precision, requested, device),
             image=data_ds.attrs["image"],
             kind=kind,
             scene=data_ds.attrs["scene"],
@@ -150,7 +156,9 @@ def run(
     return PolicySummary(w.dataset.ref, time.perf_counter() - t0, kind, False, validation)
 
 
-def with_overrides(settings: PolicySettings, epochs: int | None) -> PolicySettings:
-    if epochs is None:
-        return settings
-    return dataclasses.replace(settings, train=dataclasses.replace(settings.train, epochs=epochs))
+def with_overrides(
+    settings: PolicySettings, epochs: int | None, precision: Precision | None = None
+) -> PolicySettings:
+    changes = {"epochs": epochs, "precision": precision.value if precision else None}
+    train = dataclasses.replace(settings.train, **{k: v for k, v in changes.items() if v is not None})
+    return dataclasses.replace(settings, train=train)

@@ -32,6 +32,7 @@ from ninja_cli.estimation import Estimator
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.methods.rl import RLMethod
 from ninja_cli.models import check_same_resolution, image_of, load_network
+from ninja_cli.nets.precision import Precision, described, resolve
 from ninja_cli.rl.energy import EnergyModel
 from ninja_cli.rl.gym_env import CuttingEnv, EnvConfig
 from ninja_cli.rl.networks import SACNetConfig, architecture, policy_kwargs, resolution_for
@@ -205,9 +206,12 @@ def run(
     settings: RLSettings,
     *,
     device: torch.device,
+    precision: Precision | str = Precision.auto,
     on_step: Progress | None = None,
 ) -> RLSummary:
+    """`precision`: the estimator's inference inside the training env (SAC's networks are float32)."""
     t0 = time.perf_counter()
+    requested, used = precision, resolve(precision, "cpu")
     cores_ds = store.open(cores_ref, expect_kind="cores")
     est_ds = store.open(estimator_ref, expect_kind="estimator")
     cores = CoreSet(cores_ds)
@@ -215,12 +219,20 @@ def run(
     check_same_resolution(image_of(est_ds.attrs), image, est_ds.ref, f"the RL policy of {cores_ds.ref}")
     net = SACNetConfig(resolution=resolution_for(image, settings.env.max_resolution))
     energy = EnergyModel()
-    params = {"kind": KIND, "sac": asdict(settings), "net": asdict(net), "energy": asdict(energy)}
+    params = {
+        "kind": KIND,
+        "sac": asdict(settings),
+        "net": asdict(net),
+        "energy": asdict(energy),
+        "precision": used.value,
+    }
     existing = find_matching(store, "policy", STAGE, params, [cores_ds, est_ds])
     if existing is not None:
         return RLSummary(existing.ref, 0.0, True, existing.attrs["validation"], existing.attrs["training"])
     with torch_threads(CPU_THREADS):
-        kept, per_seed, validation = train_and_validate(cores, est_ds, settings, net, energy, device, on_step)
+        kept, per_seed, validation = train_and_validate(
+            cores, est_ds, settings, net, energy, device, used, on_step
+        )
     model, record = kept
     learn, held = split_train(cores, settings.held_out)
     best = next(s for s in per_seed if s["kept"])
@@ -248,6 +260,7 @@ def run(
             scene=asdict(cores.scene),
             kind=KIND,
             validation=validation,
+            precision=described(used, requested, "cpu"),
         )
     assert w.dataset is not None
     return RLSummary(w.dataset.ref, time.perf_counter() - t0, False, validation, training)
@@ -271,13 +284,14 @@ def train_and_validate(
     net: SACNetConfig,
     energy: EnergyModel,
     device: torch.device,
+    precision: Precision,
     on_step: Progress | None,
 ) -> tuple[tuple[SAC, _Record], list[dict[str, Any]], dict[str, dict[str, float]]]:
     """Train every seed and keep the best on the held-out cores: ((model, its record), per-seed
     summaries, the kept policy's closed-loop scores on the held-out and eval cores)."""
     image, scene = cores.image, cores.scene
     learn, held = split_train(cores, settings.held_out)
-    estimate = estimator_fn(Estimator(load_network(est_ds), image), image)
+    estimate = estimator_fn(Estimator(load_network(est_ds), image, precision=precision), image)
     learn_contours = [cores.contour(i) for i in learn]
     held_contours = [cores.contour(i) for i in held]
     runs, per_seed = [], []

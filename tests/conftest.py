@@ -52,7 +52,8 @@ def cli() -> Cli:
 
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
-    """One `roboninja train --preset tiny` from fresh tiny cores (read-only for the tests)."""
+    """One `roboninja train --preset tiny --precision fp32` from fresh tiny cores (read-only for
+    the tests)."""
     store = Store(tmp_path_factory.mktemp("trained") / "data")
     gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
     result = subprocess.run(
@@ -61,6 +62,8 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
             "train",
             "--preset",
             "tiny",
+            "--precision",
+            "fp32",  # the float32 path, forced, whatever the CI machine's bf16 units
             "--data-dir",
             str(store.root),
             "--json",

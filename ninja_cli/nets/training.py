@@ -1,4 +1,4 @@
-"""One training loop for both networks: seeded batches, bf16 on the CPU, a checkpoint every epoch.
+"""One training loop for both networks: seeded batches, bf16 where it pays, a checkpoint every epoch.
 
 Batches are synthesized in memory by the caller's `make_batch(generator, size)`; the generator
 is re-seeded from (seed, epoch) at the start of every epoch, so an epoch's batches depend on
@@ -11,6 +11,7 @@ weights_only=True)` reads them without unpickling code), written to a temporary 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from torch import nn
 
 from ninja_cli.config import ImageConfig
 from ninja_cli.errors import ConfigError
+from ninja_cli.nets.precision import Precision, resolve
 
 Inputs = torch.Tensor | tuple[torch.Tensor, ...]  # a network's positional inputs
 BatchFn = Callable[[torch.Generator, int], tuple[Inputs, torch.Tensor]]
@@ -37,10 +39,12 @@ class TrainConfig:
     lr: float = 1e-4  # the paper's Adam
     weight_decay: float = 1e-6
     seed: int = 0
-    bf16: bool = True  # autocast matmuls and convolutions to bfloat16 (the loss stays float32)
+    precision: str = Precision.auto.value  # fp32, bf16 (autocast; the loss stays float32) or auto
     channels_last: bool = True
 
     def __post_init__(self) -> None:
+        if self.precision not in {p.value for p in Precision}:
+            raise ValueError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if self.epochs < 1 or self.steps_per_epoch < 1 or self.batch_size < 2:
             raise ValueError("epochs and steps per epoch must be ≥ 1 and the batch ≥ 2 (batch norm)")
         if not 0 < self.lr <= 1 or self.weight_decay < 0:
@@ -59,8 +63,14 @@ def resolve_device(name: str) -> torch.device:
 
 
 def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager:
-    """bf16 autocast on either device (measured ~3× faster training on this CPU's bf16 units)."""
+    """bf16 autocast on either device, when `enabled` (see `nets.precision` for when it pays)."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+def resolved(config: TrainConfig, device: torch.device) -> TrainConfig:
+    """`config` with `auto` precision replaced by this machine's choice: the format changes the
+    weights, so a stage records the resolved one in its parameters."""
+    return dataclasses.replace(config, precision=resolve(config.precision, device).value)
 
 
 def to_device(x: Inputs, device: torch.device, memory: torch.memory_format) -> tuple[torch.Tensor, ...]:
@@ -73,10 +83,10 @@ def to_device(x: Inputs, device: torch.device, memory: torch.memory_format) -> t
 
 
 def bf16_pays_off(image: ImageConfig, batch: int = 1) -> bool:
-    """Whether policy inference should autocast to bf16. Measured on this CPU: at 256 px bf16
-    takes 8 ms against 12 (batch 1); at 64 px the network is so small that at batch 1 autocast's
-    per-op casts cost more than they save (6.9 against 4.6 ms, one thread), while a batch of 18
-    (closed-loop evaluation) takes 16.7 against 25.9 ms."""
+    """Whether policy inference in bf16 should autocast this call. Measured on a CPU with bf16
+    units: at 256 px bf16 takes 8 ms against 12 (batch 1); at 64 px the network is so small that
+    at batch 1 autocast's per-op casts cost more than they save (6.9 against 4.6 ms, one thread),
+    while a batch of 18 (closed-loop evaluation) takes 16.7 against 25.9 ms."""
     return image.resolution >= 128 or batch >= 4
 
 
@@ -124,6 +134,7 @@ def fit(
 ) -> History:
     """Train `net` in place for `config.epochs`, resuming from `checkpoint` if it holds one."""
     net = prepare(net, device, config.channels_last)
+    bf16 = resolve(config.precision, device) is Precision.bf16
     optim = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     history = History()
     start = 0
@@ -143,7 +154,7 @@ def fit(
             x, y = make_batch(generator, config.batch_size)
             inputs = to_device(x, device, memory)
             y = y.to(device, non_blocking=True)
-            with autocast(device, config.bf16):
+            with autocast(device, bf16):
                 prediction = net(*inputs)
             loss = loss_fn(prediction.float(), y)
             optim.zero_grad(set_to_none=True)
