@@ -33,7 +33,7 @@ class AugmentConfig:
     samples_per_step: int = 32  # K tuples per demo step
     last_iterations: int = 50  # sample paths from the optimizer's last N iterations
     seed: int = 0
-    adaptive: bool = True  # False: the non-adaptive baseline's data (τ = 0, no noise)
+    adaptive: bool = True  # False: the non-adaptive baseline's data (τ = 0, the same funnel noise)
 
     def __post_init__(self) -> None:
         if not 0 <= self.tolerance_range <= 0.05:
@@ -45,10 +45,15 @@ class AugmentConfig:
 
     @property
     def effective(self) -> AugmentConfig:
-        """The config as applied: the non-adaptive data has no tolerance and no noise."""
+        """The config as applied: the non-adaptive data has no tolerance. It keeps the funnel noise:
+        the paper's Non-adaptive differs from RoboNinja only in τ ≡ 0, and without the noise it
+        never learnt to steer back onto a path (0.375 / 0.50 completion against 0.75 / 0.70 for
+        RoboNinja's own network run at τ ≡ 0, issue #16)."""
         if self.adaptive:
             return self
-        return AugmentConfig(0.0, 0.0, self.samples_per_step, self.last_iterations, self.seed, False)
+        return AugmentConfig(
+            0.0, self.funnel_std, self.samples_per_step, self.last_iterations, self.seed, False
+        )
 
 
 @dataclass

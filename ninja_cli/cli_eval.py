@@ -84,6 +84,13 @@ def evaluate(
             help="Instead of Table I, sweep one parameter of RoboNinja: threshold, tolerance-increment or retract-steps."
         ),
     ] = None,
+    collision: Annotated[
+        str,
+        typer.Option(
+            help="Collision rule: blade (the whole swept blade meets the core; realistic) or tip "
+            "(the tip at the end of a move is in the core: the paper's Table I)."
+        ),
+    ] = "blade",
     precision: PrecisionOpt = Precision.auto,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
@@ -126,6 +133,7 @@ def evaluate(
                     policy_ref=policy,
                     loop=loop,
                     precision=precision,
+                    collision=collision,
                     on_step=on_step,
                 )
             _report_ablation(result, store.root / "tables", json_out)
@@ -143,6 +151,7 @@ def evaluate(
                 policy_ref=policy,
                 loop=loop,
                 precision=precision,
+                collision=collision,
                 on_step=on_step,
             )
         tables = _write_tables(summary, store.root / "tables")
@@ -155,6 +164,7 @@ def evaluate(
                 "ref": summary.ref,
                 "seconds": summary.seconds,
                 "env": summary.env,
+                "collision": summary.collision,
                 "episodes": summary.episodes,
                 "resumed": summary.resumed,
                 "reused": summary.reused,
@@ -167,7 +177,11 @@ def evaluate(
             }
         )
         return
-    _print_table(summary.table, summary.splits, f"Table I ({summary.env} env, {summary.ref})")
+    _print_table(
+        summary.table,
+        summary.splits,
+        f"Table I ({summary.env} env, {summary.collision} collisions, {summary.ref})",
+    )
     out.print(f"tables: {', '.join(str(p) for p in tables)}")
     if index is not None:
         out.print(f"report: {index}")
@@ -208,7 +222,11 @@ def _write_tables(summary, folder: Path) -> list[Path]:
 
     stem = summary.ref.replace("@", "-")
     return write_tables(
-        summary.table, summary.splits, folder, stem, f"Table I ({summary.env} env, {summary.ref})"
+        summary.table,
+        summary.splits,
+        folder,
+        stem,
+        f"Table I ({summary.env} env, {summary.collision} collisions, {summary.ref})",
     )
 
 

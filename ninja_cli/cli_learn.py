@@ -54,7 +54,10 @@ def augment_tolerance(
     ] = None,
     seed: Annotated[int, typer.Option(help="Random seed; same seed, same tuples.")] = 0,
     non_adaptive: Annotated[
-        bool, typer.Option("--non-adaptive", help="Write the non-adaptive baseline's data (τ = 0, no noise).")
+        bool,
+        typer.Option(
+            "--non-adaptive", help="Write the non-adaptive baseline's data (τ = 0, the same funnel noise)."
+        ),
     ] = False,
     data_dir: DataDir = None,
     json_out: JsonOut = False,

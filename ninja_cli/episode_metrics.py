@@ -13,10 +13,13 @@
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 from ninja_cli.closed_loop import FORWARD, Episode
-from ninja_cli.config import SceneConfig
+from ninja_cli.config import ImageConfig, SceneConfig
+from ninja_cli.geometry.raster import world_to_pixel
 from ninja_cli.objectives import cuttable_region, left_of_path
 
 METRIC_NAMES = (
@@ -76,6 +79,31 @@ def episode_metrics(
         "collisions": float(collisions),
         "moves": float(k),
     }
+
+
+class Estimates(Protocol):
+    """What `contact_registration` reads: an `Episode`, or an evaluation's stored episode."""
+
+    collision: np.ndarray
+    contact: np.ndarray
+    masks: np.ndarray
+    mask_moves: np.ndarray
+
+
+def contact_registration(episode: Estimates, image: ImageConfig) -> tuple[int, int]:
+    """(registered, contacts): of the collisions followed by a new estimate, how many have their
+    contact's pixel inside that estimate's core. The paper's loop relies on it: a contact that
+    does not show up in the next estimate cannot steer the policy away from it."""
+    after = {int(move): k for k, move in enumerate(episode.mask_moves)}
+    hits = [int(j) for j in np.flatnonzero(episode.collision) if int(j) in after]
+    if not hits:
+        return 0, 0
+    rows, cols = world_to_pixel(episode.contact[hits], image).T
+    r = image.resolution
+    inside = (rows >= 0) & (rows < r) & (cols >= 0) & (cols < r)
+    masks = episode.masks[[after[j] for j in hits]]
+    registered = inside & masks[np.arange(len(hits)), rows.clip(0, r - 1), cols.clip(0, r - 1)]
+    return int(registered.sum()), len(hits)
 
 
 def summarize(rows: list[dict[str, float]]) -> dict[str, float | None]:

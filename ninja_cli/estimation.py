@@ -12,13 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import shapely
 import torch
 from torch import nn
 
 from ninja_cli import images
 from ninja_cli.config import ImageConfig, SceneConfig
-from ninja_cli.geometry.raster import pixel_centres
+from ninja_cli.geometry.raster import covering_mask, pixel_centres
 from ninja_cli.nets.layers import folded_for_inference
 from ninja_cli.nets.precision import Precision, resolve
 from ninja_cli.nets.training import autocast, prepare
@@ -39,15 +38,10 @@ class CorePool:
         return self.masks.shape[0]
 
 
-def core_mask(contour: np.ndarray, image: ImageConfig) -> np.ndarray:
-    """1 inside the core at each pixel centre (as `geometry.raster.rasterize`, without the SDF)."""
-    x, y = pixel_centres(image)
-    return shapely.contains_xy(shapely.Polygon(contour), x, y).astype(np.uint8)
-
-
-def build_pool(contours: list[np.ndarray], masks: list[np.ndarray], scene: SceneConfig) -> CorePool:
+def build_pool(contours: list[np.ndarray], image: ImageConfig, scene: SceneConfig) -> CorePool:
+    """Targets are covering masks (`raster.covering_mask`): the pixel of every contact is core."""
     return CorePool(
-        torch.as_tensor(np.stack(masks), dtype=torch.float32),
+        torch.as_tensor(np.stack([covering_mask(c, image) for c in contours]), dtype=torch.float32),
         torch.as_tensor(
             np.stack([images.touchable_points(c, scene, POINTS_PER_CORE) for c in contours]),
             dtype=torch.float32,

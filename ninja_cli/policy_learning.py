@@ -26,8 +26,9 @@ VALIDATION_TOLERANCES = (0.0, 0.005, 0.01, 0.015, 0.02)
 
 
 def distance_images(cores: CoreSet, indices: list[int]) -> torch.Tensor:
-    """(n, R, R) distance images of the ground-truth masks of cores `indices`, in that order."""
-    return torch.as_tensor(np.stack([images.distance_image(cores.mask(i)) for i in indices]))
+    """(n, R, R) distance images of the ground-truth masks of cores `indices`, in that order: the
+    covering masks the estimator is trained to predict, so the policy learns on what it will see."""
+    return torch.as_tensor(np.stack([images.distance_image(cores.core_mask(i)) for i in indices]))
 
 
 @dataclass

@@ -21,10 +21,12 @@ import numpy as np
 from ninja_cli.closed_loop import OUTCOMES, Episode, LoopConfig, estimator_fn, run_episodes
 from ninja_cli.config import Preset, SceneConfig, to_params
 from ninja_cli.demos import DemoSet
+from ninja_cli.envs.geometric import COLLISION_RULES
 from ninja_cli.episode_metrics import METRIC_NAMES, episode_metrics, summarize
 from ninja_cli.errors import NinjaError
 from ninja_cli.executors import Executor, run_jobs
 from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.geometry.raster import MASK_RULE
 from ninja_cli.models import check_same_resolution, image_of, network_from_payload, network_payload
 from ninja_cli.nets.precision import Precision, described, resolve
 from ninja_cli.sim.config import SimConfig, sim_preset
@@ -77,6 +79,7 @@ class EvaluationSummary:
     seconds: float = 0.0
     models: dict[str, str] = field(default_factory=dict)
     reused: bool = False
+    collision: str = "blade"
 
 
 def parse_methods(text: str) -> list[str]:
@@ -234,16 +237,18 @@ def build_method(
     return _cached(("method", method, key, precision), make)
 
 
-def build_env(env: str, sim: SimConfig | None, batch: int, scene: SceneConfig) -> Any:
+def build_env(
+    env: str, sim: SimConfig | None, batch: int, scene: SceneConfig, collision: str = "blade"
+) -> Any:
     if env == "geometric":
         from ninja_cli.envs.geometric import GeometricEnv
 
-        return GeometricEnv(scene)
+        return GeometricEnv(scene, collision)
     from ninja_cli.envs.mpm import MpmEnv
 
     assert sim is not None
     config = dataclasses.replace(sim, batch=batch)
-    return _cached(("env", repr(config)), lambda: MpmEnv(scene, config))
+    return _cached(("env", repr(config), collision), lambda: MpmEnv(scene, config, collision))
 
 
 def run_job(
@@ -260,6 +265,7 @@ def run_job(
     scene: SceneConfig,
     threads: int,
     precision: Precision = Precision.fp32,
+    collision: str = "blade",
     progress: Any = None,
 ) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
     """Run `method` on a few cores in one batch (in a worker); episodes and metrics as parts."""
@@ -275,7 +281,7 @@ def run_job(
         lambda: Estimator(network_from_payload(estimator), image, precision=precision),
     )
     the_method = build_method(method, payload, method_key, image, scene, precision)
-    the_env = build_env(env, sim, batch, scene)
+    the_env = build_env(env, sim, batch, scene, collision)
 
     def on_move(moves: int, finished: int) -> None:
         if progress is not None and moves % 10 == 0:
@@ -346,15 +352,19 @@ def run(
     policy_ref: str | None = None,
     loop: LoopConfig | None = None,
     precision: Precision | str = Precision.auto,
+    collision: str = "blade",
     on_step: Progress | None = None,
     commit: bool = True,
 ) -> EvaluationSummary:
     """Evaluate `methods` on the cores of `splits` and commit an `evaluation` version (unless
     `commit` is False, for ablation sweeps). An identical committed evaluation (same models,
     cores, env and parameters, however it was scheduled) is reused, not rerun. `precision`: the
-    networks' inference format (it can flip a near-tie action, so it is part of the identity)."""
+    networks' inference format (it can flip a near-tie action, so it is part of the identity).
+    `collision`: the env's rule, `blade` (whole swept blade) or `tip` (the paper's Table I)."""
     t0 = time.perf_counter()
     used = resolve(precision, "cpu")
+    if collision not in COLLISION_RULES:
+        raise NinjaError(f"unknown collision rule {collision!r}; choose from {', '.join(COLLISION_RULES)}")
     loop = loop or LoopConfig()
     if env not in ENVS:
         raise NinjaError(f"unknown env {env!r}; choose from {', '.join(ENVS)}")
@@ -372,6 +382,8 @@ def run(
         "sim": to_params(sim) if sim is not None else None,
         "loop": to_params(loop),
         "precision": used.value,
+        "masks": MASK_RULE,  # NN's database
+        "collision": collision,
     }
     parents = [cores_ds, models.estimator, *models.policies.values()]
     if models.nn_demos is not None:
@@ -391,6 +403,7 @@ def run(
             time.perf_counter() - t0,
             models_used,
             reused=True,
+            collision=collision,
         )
     identity = {
         "cores": cores_ds.as_parent(),
@@ -400,6 +413,8 @@ def run(
         "loop": to_params(loop),
         "scene": to_params(scene),
         "precision": used.value,
+        "masks": MASK_RULE,
+        "collision": collision,
     }
     run_dir = RunDir(store, "evaluate", identity)
     done = run_dir.done()
@@ -436,6 +451,7 @@ def run(
                     "scene": scene,
                     "threads": threads,
                     "precision": used,
+                    "collision": collision,
                 }
             )
     finished = resumed
@@ -479,6 +495,7 @@ def run(
         resumed=resumed,
         table=table,
         models=models_used,
+        collision=collision,
     )
     if commit:
         run_params = to_params(settings) | {"executor": settings.executor.value, "batch": batch}
@@ -573,6 +590,7 @@ def ablate(
     policy_ref: str | None = None,
     loop: LoopConfig | None = None,
     precision: Precision | str = Precision.auto,
+    collision: str = "blade",
     on_step: Progress | None = None,
 ) -> AblationSummary:
     """RoboNinja with one loop parameter swept over the paper's range (Fig. 10); every other
@@ -600,6 +618,7 @@ def ablate(
             policy_ref=policy_ref,
             loop=point,
             precision=precision,
+            collision=collision,
             on_step=on_step,
             commit=False,
         )

@@ -22,6 +22,7 @@ from ninja_cli.config import CoresConfig, ImageConfig, Preset
 from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.generate import generate_core
+from ninja_cli.geometry.raster import MASK_RULE
 from ninja_cli.geometry.shapes import IN_DISTRIBUTION
 from ninja_cli.models import write_weights
 from ninja_cli.nets.precision import Precision, described
@@ -80,20 +81,16 @@ def _extra_pool_cores(cores: CoreSet, n: int) -> list[np.ndarray]:
 
 
 def build_train_pool(cores: CoreSet, extra: int) -> estimation.CorePool:
-    train = cores.train_indices()
-    contours = [cores.contour(i) for i in train]
-    masks = [cores.mask(i) for i in train]
-    for contour in _extra_pool_cores(cores, extra) if extra else []:
-        contours.append(contour)
-        masks.append(estimation.core_mask(contour, cores.image))
-    return estimation.build_pool(contours, masks, cores.scene)
+    contours = [cores.contour(i) for i in cores.train_indices()]
+    contours += _extra_pool_cores(cores, extra) if extra else []
+    return estimation.build_pool(contours, cores.image, cores.scene)
 
 
 def split_pool(cores: CoreSet, split: str) -> estimation.CorePool | None:
     idx = cores.indices(split)
     if not idx:
         return None
-    return estimation.build_pool([cores.contour(i) for i in idx], [cores.mask(i) for i in idx], cores.scene)
+    return estimation.build_pool([cores.contour(i) for i in idx], cores.image, cores.scene)
 
 
 def measure(estimator: estimation.Estimator, cores: CoreSet, prior: torch.Tensor) -> dict:
@@ -130,6 +127,7 @@ def run(
         "training": asdict(settings.train),
         "extra_cores": settings.extra_cores,
         "net": asdict(net_config),
+        "targets": MASK_RULE,
     }
     existing = find_matching(store, "estimator", STAGE, params, [cores_ds])
     if existing is not None:

@@ -20,6 +20,7 @@ from ninja_cli import policy_learning
 from ninja_cli.config import Preset
 from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.geometry.raster import MASK_RULE
 from ninja_cli.models import image_of, write_weights
 from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
 from ninja_cli.nets.precision import Precision, described
@@ -94,6 +95,7 @@ def run(
         "training": asdict(settings.train),
         "val_fraction": settings.val_fraction,
         "net": asdict(net_config),
+        "masks": MASK_RULE,
     }
     existing = find_matching(store, "policy", STAGE, params, [data_ds])
     if existing is not None:

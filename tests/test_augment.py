@@ -55,13 +55,18 @@ def test_funnel_noise_has_the_configured_spread() -> None:
     assert t.tolerance.mean() == pytest.approx(0.01, rel=0.03)  # U[0, 0.02]
 
 
-def test_non_adaptive_data_has_no_tolerance_and_no_noise() -> None:
+def test_non_adaptive_data_has_no_tolerance_and_the_same_noise() -> None:
+    """The paper's Non-adaptive differs only in τ ≡ 0: the same funnel noise, the same draws."""
     starts, actions = _tail()
-    t = augment_demo(0, starts, actions, AugmentConfig(adaptive=False, samples_per_step=4))
+    cfg = AugmentConfig(samples_per_step=400)
+    t = augment_demo(0, starts, actions, AugmentConfig(adaptive=False, samples_per_step=400))
     paths = np.stack([kinematics.poses_from_actions(starts[j], actions[j]) for j in range(len(starts))])
     assert (t.tolerance == 0).all()
-    assert np.allclose(t.pose, paths[t.iteration, t.step], atol=1e-12)
-    assert np.array_equal(t.action, actions[t.iteration, t.step])
+    n_k = t.pose[:, 2] - paths[t.iteration, t.step, 2]
+    assert n_k.std() == pytest.approx(cfg.funnel_std, rel=0.05)
+    # with τ = 0 the label action still takes the (noisy) state exactly onto the expert's next pose
+    stepped = t.pose[:, :2] + STEP * np.stack([np.sin(t.action[:, 1]), -np.cos(t.action[:, 1])], 1)
+    assert np.allclose(stepped, paths[t.iteration, t.step + 1, :2], atol=1e-12)
 
 
 def test_same_seed_same_tuples_and_demos_draw_independently() -> None:

@@ -12,6 +12,7 @@ from ninja_cli.config import SceneConfig
 from ninja_cli.envs.base import Moves
 from ninja_cli.envs.geometric import GeometricEnv
 from ninja_cli.episode_metrics import cut_so_far, episode_metrics, forward_path
+from ninja_cli.errors import NinjaError
 from ninja_cli.objectives import cuttable_region
 
 SCENE = SceneConfig()
@@ -151,6 +152,28 @@ def test_geometric_env_finds_a_core_below_the_knife() -> None:
     contacts = shapely.points(ep.contact[ep.collision])
     assert shapely.distance(contacts, shapely.Polygon(core).boundary).max() < 1e-9
     assert seen[:3] == [0, 1, 2]
+
+
+def test_the_tip_rule_ignores_the_blade_body_and_reports_the_tip() -> None:
+    """The paper's rule: only the tip at the end pose counts; the blade rule sees the body."""
+    core = np.array([[0.47, 0.12], [0.5, 0.12], [0.5, 0.15], [0.47, 0.15]])
+    start = np.array([[0.46, 0.16, 0.0]])
+    beside = np.array([[0.46, 0.13, 0.0]])  # tip left of the core, the blade's body passing its corner
+    rotated = np.array([[0.46, 0.13, -0.6]])  # blade tilted over the core: body inside, tip outside
+    into = np.array([[0.48, 0.13, 0.0]])  # tip inside
+    for rule, expected in (("blade", [False, True, True]), ("tip", [False, False, True])):
+        env = GeometricEnv(SCENE, collision=rule)
+        got = []
+        for target in (beside, rotated, into):
+            env.reset([core])
+            env.poses = start.copy()
+            moves = env.move(target, np.array([True]), np.array([True]))
+            got.append(bool(moves.collision[0]))
+            if rule == "tip" and moves.collision[0]:
+                assert np.allclose(moves.contact[0], target[0, :2])
+        assert got == expected, rule
+    with pytest.raises(NinjaError, match="collision rule"):
+        GeometricEnv(SCENE, collision="spine")
 
 
 def _episode(poses, moves, collision=None, energy=None, outcome="complete", stop=None) -> Episode:

@@ -75,6 +75,9 @@ def test_geometric_env_reuses_an_identical_evaluation_and_writes_a_report(
     assert index.is_file() and len(list((index.parent / "episodes").glob("*.html"))) == again["episodes"]
     text = cli(*args)
     assert text.exit_code == 0 and "Table I" in text.stdout and "RoboNinja" in text.stdout
+    tip = cli.json(*args, "--collision", "tip")  # the paper's rule: another evaluation
+    assert tip["ref"] != first["ref"] and tip["collision"] == "tip" and first["collision"] == "blade"
+    assert store.open(tip["ref"]).attrs["params"]["collision"] == "tip"
 
 
 def _evaluate(root: Path, *extra: str) -> subprocess.Popen:
@@ -139,6 +142,7 @@ def test_bad_inputs_give_one_line_errors(cli, store: Store) -> None:
     )
     one_line_error(cli("evaluate", *GEOMETRIC, "--methods", "roboninja,magic", *d), "magic")
     one_line_error(cli("evaluate", *GEOMETRIC, "--env", "lab", *d), "lab")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--collision", "spine", *d), "spine", "blade, tip")
     one_line_error(cli("evaluate", *GEOMETRIC, "--ablate", "speed", *d), "--ablate")
     one_line_error(cli("evaluate", *GEOMETRIC, "--threshold", "1.5", *d), "threshold")
     one_line_error(cli("evaluate", *GEOMETRIC, "--policy", "estimator@latest", *d), "estimator")

@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 
 from ninja_cli import images, kinematics
 from ninja_cli.config import CoresConfig, ImageConfig, SceneConfig
-from ninja_cli.estimation import core_mask
 from ninja_cli.geometry.generate import generate_core
-from ninja_cli.geometry.raster import rasterize
+from ninja_cli.geometry.raster import covering_mask, rasterize
+from ninja_cli.images import pixel_size, touchable_points, world_to_pixel
 
 SCENE = SceneConfig()
 IMAGE = ImageConfig(resolution=64)
@@ -89,6 +89,15 @@ def test_touchable_points_skip_the_back_wall_and_the_board(category: str, index:
     assert (~shapely.intersects(left, polygon) | ~shapely.intersects(up, polygon)).all()
 
 
-def test_core_mask_equals_the_rasterized_mask() -> None:
+def test_the_covering_mask_holds_the_raster_and_every_contour_pixel() -> None:
     core = generate_core(CoresConfig(), SCENE, "eval", "spline3", 3)
-    assert np.array_equal(core_mask(core.contour, IMAGE), rasterize(core.contour, IMAGE)[0])
+    covering = covering_mask(core.contour, IMAGE)
+    centre = rasterize(core.contour, IMAGE)[0].astype(bool)
+    assert (covering >= centre).all() and covering.sum() > centre.sum()
+    on_contour = touchable_points(core.contour, SCENE, 500)
+    rows, cols = world_to_pixel(on_contour, IMAGE).T
+    assert covering[rows, cols].all()  # a contact's pixel is core; by pixel centres only some are
+    assert not centre[rows, cols].all()
+    extra = covering & ~centre  # what it adds lies within half a pixel diagonal of the contour
+    _, sdf = rasterize(core.contour, IMAGE)
+    assert (sdf[extra] <= pixel_size(IMAGE) / np.sqrt(2) + 1e-9).all()

@@ -206,8 +206,8 @@ class _Cores:
     def train_indices(self) -> list[int]:
         return [0, 1, 3]
 
-    def mask(self, i: int) -> np.ndarray:
-        return self.masks[i].astype(np.uint8)
+    def core_mask(self, i: int) -> np.ndarray:
+        return self.masks[i].astype(bool)
 
 
 class _Demos:

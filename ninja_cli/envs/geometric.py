@@ -1,10 +1,14 @@
 """The geometric environment: rigid geometry only, no material, no energy; fast and vectorized.
 
-A move collides when the region the whole blade sweeps (the convex hull of its segments at
-the two poses) meets the core polygon; the original tested the tip point only (original
-§12 #12), so a blade could slide its body through the core unnoticed. The contact point
-reported for the collision map is where the blade first meets the contour: the point of the
-contour inside the swept region nearest to the blade's starting position.
+Two collision rules (`COLLISION_RULES`):
+- `blade` (the default, the realistic one): a move collides when the region the whole blade
+  sweeps (the convex hull of its segments at the two poses) meets the core polygon. The contact
+  point reported for the collision map is where the blade first meets the contour: the point of
+  the contour inside the swept region nearest to the blade's starting position.
+- `tip`: the rule of the paper's Table I (the original's `sim_env.py`): a move collides when the
+  blade's tip at the end pose is inside the core or on its contour, and the contact is that tip.
+  A blade can slide its body through the core unnoticed (original §12 #12); it is kept to
+  compare with the paper.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ import shapely
 from ninja_cli import kinematics
 from ninja_cli.config import SceneConfig
 from ninja_cli.envs.base import Moves
+from ninja_cli.errors import NinjaError
+
+COLLISION_RULES = ("blade", "tip")
 
 
 def start_poses(scene: SceneConfig, n: int) -> np.ndarray:
@@ -55,14 +62,27 @@ def blade_contacts(
     return hit, contact
 
 
+def tip_contacts(end: np.ndarray, cores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(collision (B,) bool, contact (B, 2)) by the paper's rule: the tip at the end pose is in
+    or on the core polygon (B,), and the contact is the tip."""
+    tips = np.asarray(end, np.float64)[:, :2]
+    hit = shapely.intersects(shapely.points(tips), cores)
+    return hit, np.where(hit[:, None], tips, np.nan)
+
+
 class GeometricEnv:
     """Cores as polygons, knives as segments; see the module docstring."""
 
     name = "geometric"
     has_energy = False
 
-    def __init__(self, scene: SceneConfig) -> None:
+    def __init__(self, scene: SceneConfig, collision: str = "blade") -> None:
+        if collision not in COLLISION_RULES:
+            raise NinjaError(
+                f"unknown collision rule {collision!r}; choose from {', '.join(COLLISION_RULES)}"
+            )
         self.scene = scene
+        self.collision = collision
         self.cores = np.array([], dtype=object)
         self.poses = np.zeros((0, 3))
 
@@ -77,7 +97,12 @@ class GeometricEnv:
         contact = np.full((len(self.poses), 2), np.nan)
         tested = np.asarray(active) & np.asarray(check)
         if tested.any():
-            hit, where = blade_contacts(self.poses[tested], targets[tested], self.cores[tested], self.scene)
+            if self.collision == "tip":
+                hit, where = tip_contacts(targets[tested], self.cores[tested])
+            else:
+                hit, where = blade_contacts(
+                    self.poses[tested], targets[tested], self.cores[tested], self.scene
+                )
             collision[tested], contact[tested] = hit, where
         self.poses = np.where(np.asarray(active)[:, None], targets, self.poses)
         return Moves(collision, contact, np.full(len(self.poses), np.nan))

@@ -28,10 +28,10 @@ class MpmEnv:
     name = "mpm"
     has_energy = True
 
-    def __init__(self, scene: SceneConfig, sim_config: SimConfig) -> None:
+    def __init__(self, scene: SceneConfig, sim_config: SimConfig, collision: str = "blade") -> None:
         self.scene = scene
         self.sim_config = dataclasses.replace(sim_config, scene=scene)  # simulate the env's scene
-        self.geometric = GeometricEnv(scene)
+        self.geometric = GeometricEnv(scene, collision)
         self.sim: CuttingSim | None = None  # built on the first reset: compiling is expensive
         self.contours: list[np.ndarray] = []
 

@@ -18,7 +18,7 @@ import trimesh
 from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.errors import NinjaError, SchemaError
 from ninja_cli.geometry.mesh import extrude
-from ninja_cli.geometry.raster import rasterize
+from ninja_cli.geometry.raster import covering_mask, rasterize
 from ninja_cli.geometry.shapes import CATEGORIES, MAX_PARAMS, PARAM_NAMES
 from ninja_cli.store.commit import DatasetWriter
 from ninja_cli.store.store import Dataset
@@ -134,6 +134,7 @@ class CoreSet:
         if not (len(self._category_codes) == len(self._contour_ends) == len(self._sources) == n):
             raise SchemaError(f"{dataset.ref}: per-core arrays disagree on the number of cores")
         self._group = g
+        self._covering: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self._split_codes)
@@ -181,7 +182,15 @@ class CoreSet:
         )
 
     def mask(self, i: int) -> np.ndarray:
+        """The stored raster: 1 where the pixel's centre is inside the core (for display)."""
         return self._group["image/mask"][i]
+
+    def core_mask(self, i: int) -> np.ndarray:
+        """(R, R) bool, the mask the estimator and the policies learn: every pixel the core
+        touches (`raster.covering_mask`), computed from the contour and kept."""
+        if i not in self._covering:
+            self._covering[i] = covering_mask(self.contour(i), self.image)
+        return self._covering[i]
 
     def sdf(self, i: int) -> np.ndarray:
         return self._group["image/sdf"][i]

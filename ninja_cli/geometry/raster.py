@@ -25,6 +25,24 @@ def world_to_pixel(xy: np.ndarray, image: ImageConfig) -> np.ndarray:
     return np.stack([row, col], axis=1).astype(np.int64)
 
 
+MASK_RULE = "covering"  # recorded in the parameters of everything trained or evaluated on these masks
+
+
+def covering_mask(contour: np.ndarray, image: ImageConfig) -> np.ndarray:
+    """(R, R) bool: True where the core touches the pixel's square, its inside or its contour.
+
+    The masks the learned parts train on and predict. A collision point lies on the contour, so
+    by this rule its pixel is always core, as in the original, whose `fillPoly` fills the boundary
+    pixels too. By the pixel-centre rule of `rasterize` only about half of those pixels were core,
+    so an estimator trained on them could not learn that a contact is core, and a contact barely
+    changed the next estimate."""
+    polygon = shapely.Polygon(contour)
+    shapely.prepare(polygon)
+    x, y = pixel_centres(image)
+    h = (image.x_range[1] - image.x_range[0]) / image.resolution / 2 * (1 + 1e-9)  # edges included
+    return shapely.intersects(polygon, shapely.box(x - h, y - h, x + h, y + h))
+
+
 def rasterize(contour: np.ndarray, image: ImageConfig) -> tuple[np.ndarray, np.ndarray]:
     """Mask (uint8, 1 inside) and exact signed distance (float32, scene units, < 0 inside)."""
     polygon = shapely.Polygon(contour)

@@ -98,5 +98,5 @@ def database_arrays(cores: CoreSet, demos: DemoSet) -> dict[str, Any]:
     picked = [i for i in range(len(demos)) if int(demos.core_index[i]) in train]
     if not picked:
         raise NinjaError(f"{demos.dataset.ref} has no demo of a train core of {cores.dataset.ref}")
-    masks = np.stack([cores.mask(int(demos.core_index[i])) > 0 for i in picked])
+    masks = np.stack([cores.core_mask(int(demos.core_index[i])) for i in picked])
     return {"masks": masks, "paths": [demos.poses(i) for i in picked]}

@@ -57,7 +57,7 @@ def plot_estimator(ds: Dataset, cores: CoreSet, path: Path, *, per_split: int = 
     generator = torch.Generator().manual_seed(0)
     for row, (split, index) in enumerate(picks):
         contour = cores.contour(index)
-        pool = estimation.build_pool([contour], [cores.mask(index)], cores.scene)
+        pool = estimation.build_pool([contour], image, cores.scene)
         for col, k in enumerate(PLOT_KS):
             ax = axes[row, col]
             points, valid = estimation.sample_points(pool, torch.tensor([0]), torch.tensor([k]), generator)
@@ -79,9 +79,7 @@ def plot_estimator(ds: Dataset, cores: CoreSet, path: Path, *, per_split: int = 
         idx = cores.indices(split)
         if not idx:
             continue
-        pool = estimation.build_pool(
-            [cores.contour(i) for i in idx], [cores.mask(i) for i in idx], cores.scene
-        )
+        pool = estimation.build_pool([cores.contour(i) for i in idx], image, cores.scene)
         ious = estimation.evaluate(estimator, pool, cores.scene, ks=ks, draws=4)["iou"]
         line = curve.plot(ks, [ious[str(k)] for k in ks], style, label=f"{split} ({len(idx)} cores)")[0]
         if prior.numel():  # an imported model has no prior
