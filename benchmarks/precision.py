@@ -7,7 +7,8 @@ Prints the CPU (model, torch's capability, bf16 units from the flags), then for 
 float32 time, the bf16-autocast time and their ratio measured in the same run:
 - the conv layer of the issue (batch 32, 64 channels, 64², forward + backward, one thread);
 - `nets.precision`'s probe (what `auto` measures on a CPU with bf16 units);
-- one training step of the quick U-Net (batch 32) and of the quick policy (batch 128), two threads.
+- one training step of the quick U-Net (batch 32) and of the quick policy (batch 128), on
+  `--threads` torch threads (default 2).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def conv_layer(bf16: bool) -> float:
     return timed(step, 1 if bf16 else 3)
 
 
-def train_step(name: str, bf16: bool, threads: int = 2) -> float:
+def train_step(name: str, bf16: bool, threads: int) -> float:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     if name == "unet":
@@ -72,16 +73,24 @@ def train_step(name: str, bf16: bool, threads: int = 2) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the issue's single conv layer")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads for the training steps")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     info = cpu_info()
     rows = {}
     print(f"CPU: {info.describe()}; torch {torch.__version__}")
     print(f"probe (nets.precision): fp32/bf16 = {measure_bf16_speedup():.2f}; auto → {resolve('auto').value}")
     cases = [("conv layer 32×64×64², 1 thread", lambda b: conv_layer(b))] if not args.quick else []
     cases += [
-        ("U-Net train step, batch 32, 2 threads", lambda b: train_step("unet", b)),
-        ("policy train step, batch 128, 2 threads", lambda b: train_step("policy", b)),
+        (
+            f"U-Net train step, batch 32, {args.threads} threads",
+            lambda b: train_step("unet", b, args.threads),
+        ),
+        (
+            f"policy train step, batch 128, {args.threads} threads",
+            lambda b: train_step("policy", b, args.threads),
+        ),
     ]
     for label, run in cases:
         fp32, bf16 = run(False), run(True)
