@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from ninja_cli import estimation
 from ninja_cli.closed_loop import LoopConfig, estimator_fn, run_episodes
@@ -18,26 +17,16 @@ from ninja_cli.envs.geometric import GeometricEnv
 from ninja_cli.episode_metrics import contact_registration
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.methods.greedy import GreedyMethod
-from ninja_cli.nets.training import TrainConfig, fit
-from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.nets.training import TrainConfig
 from ninja_cli.store import Store
-from stages import train_estimator
+from tests.test_precision import trained_unet
 
 
 @pytest.fixture(scope="module")
 def estimator(tiny_store: Store) -> tuple[estimation.Estimator, CoreSet]:
     cores = CoreSet(tiny_store.open("cores@latest"))
-    pool = train_estimator.build_train_pool(cores, 60)
-    torch.manual_seed(0)
-    net = UNet(UNetConfig(resolution=cores.image.resolution))
     config = TrainConfig(epochs=1, steps_per_epoch=80, batch_size=16, lr=2e-3, precision="fp32")
-    fit(
-        net,
-        config,
-        estimation.batch_maker(pool, cores.image),
-        estimation.bce_loss,
-        device=torch.device("cpu"),
-    )
+    net = trained_unet(cores, config, extra_cores=60)
     return estimation.Estimator(net, cores.image, precision="fp32"), cores
 
 

@@ -86,25 +86,22 @@ def test_train_config_rejects_an_unknown_precision() -> None:
         TrainConfig(precision="fp16")
 
 
-def _trained_unet(cores: CoreSet, fmt: str) -> torch.nn.Module:
-    pool = train_estimator.build_train_pool(cores, 0)
+def trained_unet(cores: CoreSet, config: TrainConfig, extra_cores: int = 0) -> torch.nn.Module:
+    """A U-Net trained on the train split of `cores` (+ fresh cores), seed 0."""
+    pool = train_estimator.build_train_pool(cores, extra_cores)
     torch.manual_seed(0)
     net = UNet(UNetConfig(resolution=cores.image.resolution))
-    config = TrainConfig(epochs=2, steps_per_epoch=4, batch_size=8, lr=1e-3, precision=fmt)
-    fit(
-        net,
-        config,
-        estimation.batch_maker(pool, cores.image),
-        estimation.bce_loss,
-        device=torch.device("cpu"),
-    )
+    make_batch = estimation.batch_maker(pool, cores.image)
+    fit(net, config, make_batch, estimation.bce_loss, device=torch.device("cpu"))
     return net
 
 
 @pytest.mark.parametrize("trained_in", ["fp32", "bf16"])
 def test_an_estimator_evaluates_the_same_in_either_precision(tiny_store: Store, trained_in: str) -> None:
     cores = CoreSet(tiny_store.open("cores@latest"))
-    net = _trained_unet(cores, trained_in)
+    net = trained_unet(
+        cores, TrainConfig(epochs=2, steps_per_epoch=4, batch_size=8, lr=1e-3, precision=trained_in)
+    )
     pool = train_estimator.build_train_pool(cores, 0)
     generator = torch.Generator().manual_seed(1)
     maps, _ = estimation.batch_maker(pool, cores.image)(generator, 16)
