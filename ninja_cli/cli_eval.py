@@ -43,7 +43,11 @@ def evaluate(
         str, typer.Option(help="all, or a comma list of roboninja, non_adaptive, greedy, nn, rl.")
     ] = "all",
     env: Annotated[
-        str, typer.Option(help="mpm (physics: energy and physical cut) or geometric (fast, no energy).")
+        str,
+        typer.Option(
+            help="mpm (physics: energy and physical cut), geometric (fast, no energy), or a comma "
+            "list: one evaluation and one Table I per env."
+        ),
     ] = "mpm",
     cores: Annotated[
         str, typer.Option(help="Cores to evaluate on (imported ones too, with --split custom).")
@@ -87,10 +91,17 @@ def evaluate(
     collision: Annotated[
         str,
         typer.Option(
-            help="Collision rule: blade (the whole swept blade meets the core; realistic) or tip "
-            "(the tip at the end of a move is in the core: the paper's Table I)."
+            help="Collision rule: blade (the whole swept blade meets the core; realistic), tip "
+            "(the tip at the end of a move is in the core: the paper's Table I), or a comma list."
         ),
     ] = "blade",
+    limit: Annotated[
+        int | None,
+        typer.Option(
+            help="At most this many cores per split, spread over its categories (0: all). Default: "
+            "10 in the MPM env at --preset quick (the quick set), all otherwise."
+        ),
+    ] = None,
     precision: PrecisionOpt = Precision.auto,
     data_dir: DataDir = None,
     json_out: JsonOut = False,
@@ -102,7 +113,8 @@ def evaluate(
     is printed and written as Markdown, CSV and JSON under <data-dir>/tables/. Interrupted runs
     resume: rerun the same command.
 
-    Example: roboninja evaluate --preset quick --workers 2 --report report/
+    Examples: roboninja evaluate --preset quick --workers 2 --report report/
+              roboninja evaluate --env geometric,mpm --collision tip,blade --workers 2
     """
     from stages import evaluate as stage
 
@@ -111,80 +123,115 @@ def evaluate(
             raise ConfigError("--workers must be at least 1")
         if batch is not None and batch < 1:
             raise ConfigError("--batch must be at least 1")
-        splits = [s.strip() for s in split.split(",") if s.strip()]
-        if not splits:
-            raise ConfigError("--split needs at least one split")
+        splits = _items(split, "--split")
+        envs, rules = _items(env, "--env"), _items(collision, "--collision")
+        bad = [e for e in envs if e not in stage.ENVS] + [r for r in rules if r not in stage.COLLISION_RULES]
+        if bad:
+            raise ConfigError(
+                f"unknown {bad[0]!r}: --env takes {', '.join(stage.ENVS)}, "
+                f"--collision takes {', '.join(stage.COLLISION_RULES)}"
+            )
+        if limit is not None and limit < 0:
+            raise ConfigError("--limit must be ≥ 0 (0: every core)")
         loop = _loop(threshold, retract_steps, tolerance_increment, max_moves)
         settings = stage.RunSettings(executor, workers, ray_address, batch)
         store = open_store(data_dir)
         if ablate is not None:
             if ablate not in ABLATE_CHOICES:
                 raise ConfigError(f"--ablate must be one of {', '.join(ABLATE_CHOICES)}, got {ablate!r}")
+            if len(envs) > 1 or len(rules) > 1:
+                raise ConfigError("--ablate sweeps one env and one collision rule at a time")
             with progress_bars() as on_step:
                 result = stage.ablate(
                     store,
                     cores,
                     ablate,
                     splits,
-                    env,
+                    envs[0],
                     preset,
                     settings,
                     estimator_ref=estimator,
                     policy_ref=policy,
                     loop=loop,
                     precision=precision,
-                    collision=collision,
+                    collision=rules[0],
+                    limit=stage.default_limit(envs[0], preset) if limit is None else limit,
                     on_step=on_step,
                 )
             _report_ablation(result, store.root / "tables", json_out)
             return
-        with progress_bars() as on_step:
-            summary = stage.run(
-                store,
-                cores,
-                stage.parse_methods(methods),
-                splits,
-                env,
-                preset,
-                settings,
-                estimator_ref=estimator,
-                policy_ref=policy,
-                loop=loop,
-                precision=precision,
-                collision=collision,
-                on_step=on_step,
-            )
-        tables = _write_tables(summary, store.root / "tables")
-        index = _write_report(store, summary.ref, report) if report is not None else None
+        chosen = stage.parse_methods(methods)
+        done = []
+        for each_env in envs:
+            for rule in rules:
+                with progress_bars() as on_step:
+                    summary = stage.run(
+                        store,
+                        cores,
+                        chosen,
+                        splits,
+                        each_env,
+                        preset,
+                        settings,
+                        estimator_ref=estimator,
+                        policy_ref=policy,
+                        loop=loop,
+                        precision=precision,
+                        collision=rule,
+                        limit=stage.default_limit(each_env, preset) if limit is None else limit,
+                        on_step=on_step,
+                    )
+                tables = _write_tables(summary, store.root / "tables")
+                if not json_out:
+                    _print_summary(summary, tables)
+                done.append((summary, tables))
+        index = _write_reports(store, [s for s, _ in done], report) if report is not None else None
     if json_out:
-        from ninja_cli.episode_metrics import TABLE_KEYS as keys
-
-        emit_json(
-            {
-                "ref": summary.ref,
-                "seconds": summary.seconds,
-                "env": summary.env,
-                "collision": summary.collision,
-                "episodes": summary.episodes,
-                "resumed": summary.resumed,
-                "reused": summary.reused,
-                "models": summary.models,
-                "table": {
-                    m: {s: {k: v[k] for k in keys} for s, v in by.items()} for m, by in summary.table.items()
-                },
-                "tables": [str(p) for p in tables],
-                "report": str(index) if index else None,
-            }
-        )
+        blocks = [_json_block(summary, tables) for summary, tables in done]
+        if len(blocks) == 1:
+            emit_json(blocks[0] | {"report": str(index) if index else None})
+        else:
+            emit_json({"evaluations": blocks, "report": str(index) if index else None})
         return
+    if index is not None:
+        out.print(f"report: {index}")
+
+
+def _items(text: str, option: str) -> list[str]:
+    """A comma list option's items, in order, without repeats."""
+    items = list(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
+    if not items:
+        raise ConfigError(f"{option} needs at least one value")
+    return items
+
+
+def _json_block(summary, tables: list[Path]) -> dict:
+    from ninja_cli.episode_metrics import TABLE_KEYS as keys
+
+    return {
+        "ref": summary.ref,
+        "seconds": summary.seconds,
+        "env": summary.env,
+        "collision": summary.collision,
+        "episodes": summary.episodes,
+        "resumed": summary.resumed,
+        "reused": summary.reused,
+        "models": summary.models,
+        "table": {
+            m: {s: {k: v[k] for k in keys} | {"ci": v.get("ci")} for s, v in by.items()}
+            for m, by in summary.table.items()
+        },
+        "tables": [str(p) for p in tables],
+    }
+
+
+def _print_summary(summary, tables: list[Path]) -> None:
     _print_table(
         summary.table,
         summary.splits,
         f"Table I ({summary.env} env, {summary.collision} collisions, {summary.ref})",
     )
     out.print(f"tables: {', '.join(str(p) for p in tables)}")
-    if index is not None:
-        out.print(f"report: {index}")
     resumed = f", {summary.resumed} episodes resumed" if summary.resumed else ""
     out.print(
         f"{'reused' if summary.reused else 'committed'} [bold]{summary.ref}[/bold]: "
@@ -198,7 +245,7 @@ SHORT = ("Complete ↑", "Cut ↑", "Collide ↓", "Eng ↓", "Eng max ↓")
 def _print_table(table: dict, splits: list[str], title: str) -> None:
     """The paper's layout (splits side by side) where the terminal is wide enough, else one
     block per split."""
-    from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell, label
+    from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell_with_interval, label
 
     groups = [splits] if out.width >= 40 + 52 * len(splits) else [[s] for s in splits]
     for group in groups:
@@ -213,7 +260,9 @@ def _print_table(table: dict, splits: list[str], title: str) -> None:
             for name in SHORT:
                 view.add_column(prefix + name, justify="right")
         for method, by_split in table.items():
-            view.add_row(label(method), *(cell(by_split[s][k]) for s in group for k, _ in COLUMNS))
+            view.add_row(
+                label(method), *(cell_with_interval(by_split[s], k, "\n") for s in group for k, _ in COLUMNS)
+            )
         out.print(view)
 
 
@@ -228,6 +277,29 @@ def _write_tables(summary, folder: Path) -> list[Path]:
         stem,
         f"Table I ({summary.env} env, {summary.collision} collisions, {summary.ref})",
     )
+
+
+def _write_reports(store, summaries: list, folder: Path) -> Path:
+    """One evaluation: its report in `folder`. Several: one report each in `folder/<env>-<rule>/`
+    and an index page linking them, so `--env geometric,mpm --collision tip,blade` keeps all four."""
+    if len(summaries) == 1:
+        return _write_report(store, summaries[0].ref, folder)
+    import html
+
+    links = []
+    for summary in summaries:
+        name = f"{summary.env}-{summary.collision}"
+        page = _write_report(store, summary.ref, folder / name)
+        links.append(
+            f'<li><a href="{name}/{page.name}">{html.escape(summary.ref)}</a>: {summary.env} env, '
+            f"{summary.collision} collisions</li>"
+        )
+    index = folder / "index.html"
+    index.write_text(
+        "<!doctype html><meta charset='utf-8'><title>roboninja evaluations</title>"
+        "<h1>Evaluations</h1><ul>" + "".join(links) + "</ul>\n"
+    )
+    return index
 
 
 def _write_report(store, ref: str, folder: Path) -> Path:

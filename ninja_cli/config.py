@@ -116,7 +116,7 @@ def cores_preset(preset: Preset) -> CoresConfig:
         )
     if preset is Preset.quick:
         return CoresConfig(
-            n_train=24, n_eval=8, n_ood=10, contour_samples=500, image=ImageConfig(resolution=64)
+            n_train=24, n_eval=50, n_ood=50, contour_samples=500, image=ImageConfig(resolution=64)
         )
     return CoresConfig(
         n_train=300, n_eval=50, n_ood=50, contour_samples=1000, image=ImageConfig(resolution=256)

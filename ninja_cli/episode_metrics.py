@@ -106,12 +106,32 @@ def contact_registration(episode: Estimates, image: ImageConfig) -> tuple[int, i
     return int(registered.sum()), len(hits)
 
 
-def summarize(rows: list[dict[str, float]]) -> dict[str, float | None]:
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0  # fixed: the same episodes give the same intervals on every machine
+
+
+def bootstrap_interval(values: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """The percentile bootstrap interval of the mean of `values` (episodes resampled with
+    replacement). With 8-10 episodes per cell it is wide, which is the point: it shows which
+    differences between methods the episode counts can resolve."""
+    values = np.asarray(values, np.float64)
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    means = values[rng.integers(0, len(values), (BOOTSTRAP_RESAMPLES, len(values)))].mean(1)
+    tail = (1.0 - level) / 2
+    lo, hi = np.quantile(means, [tail, 1.0 - tail])
+    return float(lo), float(hi)
+
+
+def summarize(rows: list[dict[str, float]]) -> dict:
     """Table I's cell block for a set of episodes: the mean of each metric (None where no
-    episode has it: energy in the geometric env), and the count."""
-    out: dict[str, float | None] = {}
+    episode has it: energy in the geometric env), its 95% bootstrap interval under "ci", and the
+    count."""
+    out: dict = {}
+    ci: dict[str, list[float] | None] = {}
     for key in TABLE_KEYS[:-1]:
-        values = [r[key] for r in rows if np.isfinite(r[key])]
-        out[key] = float(np.mean(values)) if values else None
+        values = np.array([r[key] for r in rows if np.isfinite(r[key])])
+        out[key] = float(values.mean()) if len(values) else None
+        ci[key] = list(bootstrap_interval(values)) if len(values) else None
     out["episodes"] = len(rows)
+    out["ci"] = ci
     return out

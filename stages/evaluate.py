@@ -327,8 +327,37 @@ def _episode_from(arrays: dict[str, np.ndarray]) -> Episode:
     )
 
 
-def select_cores(cores: CoreSet, splits: list[str]) -> dict[str, list[int]]:
-    """Core indices per split; a one-line error naming what the cores do have."""
+QUICK_MPM_LIMIT = 10  # cores per split: a quick MPM episode costs ~3 s per method and core on 2 cores
+
+
+def default_limit(env: str, preset: Preset) -> int | None:
+    """How many cores per split an evaluation takes when the user does not say: the quick preset's
+    MPM runs the quick set (the first 10 per split); the geometric env and the other presets, all."""
+    return QUICK_MPM_LIMIT if env == "mpm" and preset is Preset.quick else None
+
+
+def spread_first(cores: CoreSet, indices: list[int], limit: int | None) -> list[int]:
+    """The first `limit` of `indices`, taken round-robin over their categories in order (the OOD
+    split lists its five categories one after another: its first 10 are 2 of each, not 10
+    spline2). Because gen-cores never changes the first k cores of a category when asked for
+    more, the quick set's 8 + 10 are the first cores of a 50 + 50 set."""
+    if limit is None or limit <= 0 or limit >= len(indices):
+        return list(indices)
+    by_category: dict[str, list[int]] = {}
+    for i in indices:
+        by_category.setdefault(cores.category(i), []).append(i)
+    queues = list(by_category.values())
+    picked: list[int] = []
+    depth = 0
+    while len(picked) < limit:
+        picked += [q[depth] for q in queues if depth < len(q)][: limit - len(picked)]
+        depth += 1
+    return sorted(picked)
+
+
+def select_cores(cores: CoreSet, splits: list[str], limit: int | None = None) -> dict[str, list[int]]:
+    """Core indices per split (at most `limit` each, see `spread_first`); a one-line error naming
+    what the cores do have."""
     have = sorted({cores.split(i) for i in range(len(cores))})
     missing = [s for s in splits if not cores.indices(split=s)]
     if missing:
@@ -336,7 +365,7 @@ def select_cores(cores: CoreSet, splits: list[str]) -> dict[str, list[int]]:
             f"{cores.dataset.ref} has no {', '.join(repr(s) for s in missing)} cores (it has: {', '.join(have)}); "
             f"use --split {','.join(s for s in have if s != 'train')}"
         )
-    return {s: cores.indices(split=s) for s in splits}
+    return {s: spread_first(cores, cores.indices(split=s), limit) for s in splits}
 
 
 def run(
@@ -353,6 +382,7 @@ def run(
     loop: LoopConfig | None = None,
     precision: Precision | str = Precision.auto,
     collision: str = "blade",
+    limit: int | None = None,
     on_step: Progress | None = None,
     commit: bool = True,
 ) -> EvaluationSummary:
@@ -360,7 +390,8 @@ def run(
     `commit` is False, for ablation sweeps). An identical committed evaluation (same models,
     cores, env and parameters, however it was scheduled) is reused, not rerun. `precision`: the
     networks' inference format (it can flip a near-tie action, so it is part of the identity).
-    `collision`: the env's rule, `blade` (whole swept blade) or `tip` (the paper's Table I)."""
+    `collision`: the env's rule, `blade` (whole swept blade) or `tip` (the paper's Table I).
+    `limit`: at most this many cores per split (`spread_first`; None or 0: all)."""
     t0 = time.perf_counter()
     used = resolve(precision, "cpu")
     if collision not in COLLISION_RULES:
@@ -370,7 +401,7 @@ def run(
         raise NinjaError(f"unknown env {env!r}; choose from {', '.join(ENVS)}")
     cores_ds = store.open(cores_ref, expect_kind="cores")
     cores = CoreSet(cores_ds)
-    per_split = select_cores(cores, splits)
+    per_split = select_cores(cores, splits, limit)
     models = resolve_models(store, methods, estimator_ref, policy_ref, cores.image)
     scene = cores.scene
     sim = mpm_config(preset) if env == "mpm" else None
@@ -384,6 +415,7 @@ def run(
         "precision": used.value,
         "masks": MASK_RULE,  # NN's database
         "collision": collision,
+        "limit": limit or None,
     }
     parents = [cores_ds, models.estimator, *models.policies.values()]
     if models.nn_demos is not None:
@@ -591,6 +623,7 @@ def ablate(
     loop: LoopConfig | None = None,
     precision: Precision | str = Precision.auto,
     collision: str = "blade",
+    limit: int | None = None,
     on_step: Progress | None = None,
 ) -> AblationSummary:
     """RoboNinja with one loop parameter swept over the paper's range (Fig. 10); every other
@@ -619,6 +652,7 @@ def ablate(
             loop=point,
             precision=precision,
             collision=collision,
+            limit=limit,
             on_step=on_step,
             commit=False,
         )

@@ -13,14 +13,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ninja_cli.closed_loop import OUTCOMES
 from ninja_cli.config import ImageConfig
+from ninja_cli.episode_metrics import bootstrap_interval
 from ninja_cli.models import write_weights
 from ninja_cli.nets.unet import UNet, UNetConfig
 from ninja_cli.store import Store, writer
 from ninja_cli.store.runs import RUNS_DIR
-from stages.evaluate import METHODS
+from stages.evaluate import METHODS, spread_first
 from tests.test_cli import one_line_error
 
 KEYS = {"completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max", "episodes"}
@@ -75,9 +78,52 @@ def test_geometric_env_reuses_an_identical_evaluation_and_writes_a_report(
     assert index.is_file() and len(list((index.parent / "episodes").glob("*.html"))) == again["episodes"]
     text = cli(*args)
     assert text.exit_code == 0 and "Table I" in text.stdout and "RoboNinja" in text.stdout
-    tip = cli.json(*args, "--collision", "tip")  # the paper's rule: another evaluation
-    assert tip["ref"] != first["ref"] and tip["collision"] == "tip" and first["collision"] == "blade"
+    # both rules in one call: the blade evaluation is reused, the paper's tip rule is another one
+    both = cli.json(*args, "--collision", "blade,tip", "--report", tmp_path / "both")
+    blade, tip = both["evaluations"]
+    assert blade["reused"] and blade["ref"] == first["ref"] and first["collision"] == "blade"
+    assert tip["ref"] != first["ref"] and tip["collision"] == "tip"
     assert store.open(tip["ref"]).attrs["params"]["collision"] == "tip"
+    links = Path(both["report"]).read_text()
+    assert "geometric-blade/index.html" in links and "geometric-tip/index.html" in links
+    assert (tmp_path / "both" / "geometric-tip" / "index.html").is_file()
+    for cells in tip["table"]["greedy"].values():  # every mean inside its bootstrap interval
+        for key in ("completion", "cut_mass", "collision_ratio"):
+            lo, hi = cells["ci"][key]
+            assert lo - 1e-12 <= cells[key] <= hi + 1e-12
+    assert "[" in text.stdout  # the terminal table prints the intervals
+    md = Path(first["tables"][0]).read_text()
+    assert "bootstrap" in md and "] |" in md
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.0, 1.0), min_size=1, max_size=60))
+def test_the_bootstrap_interval_brackets_the_mean_and_is_repeatable(values: list[float]) -> None:
+    lo, hi = bootstrap_interval(np.array(values))
+    assert min(values) - 1e-12 <= lo <= hi <= max(values) + 1e-12
+    if len(set(values)) == 1:  # nothing to resample: the interval is the value
+        assert lo == pytest.approx(values[0]) and hi == pytest.approx(values[0])
+    assert bootstrap_interval(np.array(values)) == (lo, hi)
+
+
+def test_the_interval_narrows_with_the_paper_counts() -> None:
+    rng = np.random.default_rng(1)
+    few, many = (rng.random(n) < 0.6 for n in (10, 50))
+    assert np.subtract(*bootstrap_interval(many)[::-1]) < np.subtract(*bootstrap_interval(few)[::-1])
+
+
+def test_the_quick_set_is_the_first_cores_of_each_category() -> None:
+    class Cores:
+        def category(self, i: int) -> str:
+            return "spline" if i < 50 else ("a", "b", "c", "d", "e")[(i - 50) // 10]
+
+    cores = Cores()
+    assert spread_first(cores, list(range(50)), 10) == list(range(10))
+    ood = spread_first(cores, list(range(50, 100)), 10)
+    assert ood == [50, 51, 60, 61, 70, 71, 80, 81, 90, 91]  # 2 of each of the five categories
+    assert spread_first(cores, list(range(50, 100)), 7) == [50, 51, 60, 61, 70, 80, 90]
+    assert spread_first(cores, list(range(5)), 0) == list(range(5))
+    assert spread_first(cores, list(range(5)), 9) == list(range(5))
 
 
 def _evaluate(root: Path, *extra: str) -> subprocess.Popen:
@@ -88,7 +134,7 @@ def _evaluate(root: Path, *extra: str) -> subprocess.Popen:
             "evaluate",
             *GEOMETRIC,
             "--methods",
-            "roboninja,non_adaptive,greedy,nn",
+            "roboninja,nn",  # a network and a database: both kinds of payload resume
             "--batch",
             "1",
             "--data-dir",
@@ -143,6 +189,12 @@ def test_bad_inputs_give_one_line_errors(cli, store: Store) -> None:
     one_line_error(cli("evaluate", *GEOMETRIC, "--methods", "roboninja,magic", *d), "magic")
     one_line_error(cli("evaluate", *GEOMETRIC, "--env", "lab", *d), "lab")
     one_line_error(cli("evaluate", *GEOMETRIC, "--collision", "spine", *d), "spine", "blade, tip")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--collision", "tip,spine", *d), "spine")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--env", "geometric,", "--collision", ",", *d), "--collision")
+    one_line_error(cli("evaluate", *GEOMETRIC, "--limit", "-1", *d), "--limit")
+    one_line_error(
+        cli("evaluate", *GEOMETRIC, "--env", "geometric,mpm", "--ablate", "threshold", *d), "one env"
+    )
     one_line_error(cli("evaluate", *GEOMETRIC, "--ablate", "speed", *d), "--ablate")
     one_line_error(cli("evaluate", *GEOMETRIC, "--threshold", "1.5", *d), "threshold")
     one_line_error(cli("evaluate", *GEOMETRIC, "--policy", "estimator@latest", *d), "estimator")

@@ -31,6 +31,20 @@ def cell(value: float) -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.3f}"
 
 
+def interval(block: dict, key: str) -> tuple[float, float] | None:
+    """The 95% bootstrap interval of a cell; None where the metric does not exist, or for an
+    evaluation made before intervals were recorded."""
+    bounds = (block.get("ci") or {}).get(key)
+    return (float(bounds[0]), float(bounds[1])) if bounds else None
+
+
+def cell_with_interval(block: dict, key: str, separator: str = " ") -> str:
+    """'0.796 [0.731, 0.852]': the mean and its interval, as docs/benchmarks.md prints Table I."""
+    bounds = interval(block, key)
+    value = cell(block[key])
+    return value if bounds is None else f"{value}{separator}[{bounds[0]:.2f}, {bounds[1]:.2f}]"
+
+
 def label(method: str) -> str:
     return LABELS.get(method, method)
 
@@ -40,7 +54,10 @@ def header(splits: list[str]) -> list[str]:
 
 
 def rows(table: Table, splits: list[str]) -> list[list[str]]:
-    return [[label(m), *(cell(table[m][s][key]) for s in splits for key, _ in COLUMNS)] for m in table]
+    return [
+        [label(m), *(cell_with_interval(table[m][s], key) for s in splits for key, _ in COLUMNS)]
+        for m in table
+    ]
 
 
 def to_markdown(table: Table, splits: list[str], title: str = "") -> str:
@@ -52,7 +69,8 @@ def to_markdown(table: Table, splits: list[str], title: str = "") -> str:
     lines += [
         "",
         "Episodes per method: "
-        + ", ".join(f"{SPLIT_LABELS.get(s, s)} {'/'.join(map(str, e))}" for s, e in episodes.items()),
+        + ", ".join(f"{SPLIT_LABELS.get(s, s)} {'/'.join(map(str, e))}" for s, e in episodes.items())
+        + ". In brackets: 95% bootstrap intervals over episodes.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -60,12 +78,21 @@ def to_markdown(table: Table, splits: list[str], title: str = "") -> str:
 def to_csv(table: Table, splits: list[str]) -> str:
     buffer = io.StringIO()
     w = csv.writer(buffer)
-    w.writerow(["method", "split", *(k for k, _ in COLUMNS), "cut_physical", "episodes"])
+    bounds = [f"{k}_{end}" for k, _ in COLUMNS for end in ("lo", "hi")]
+    w.writerow(["method", "split", *(k for k, _ in COLUMNS), "cut_physical", "episodes", *bounds])
     for m, by_split in table.items():
         for s in splits:
             v = by_split[s]
+            limits = [interval(v, k) or (float("nan"), float("nan")) for k, _ in COLUMNS]
             w.writerow(
-                [m, s, *(v[k] for k, _ in COLUMNS), v.get("cut_physical", float("nan")), v["episodes"]]
+                [
+                    m,
+                    s,
+                    *(v[k] for k, _ in COLUMNS),
+                    v.get("cut_physical", float("nan")),
+                    v["episodes"],
+                    *(x for pair in limits for x in pair),
+                ]
             )
     return buffer.getvalue()
 
