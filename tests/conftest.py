@@ -1,14 +1,25 @@
 """Shared fixtures: a tiny store and a tiny trained store per session, a CLI runner that
-separates stdout from stderr."""
+separates stdout from stderr.
+
+The suite runs on pytest-xdist workers (pyproject's addopts), one per core. Each worker keeps to
+one compute thread, so two workers on two cores do not oversubscribe them (a second torch thread
+on a busy core made policy calls 12× slower), and the trained store is built once, by whichever
+worker asks first, and shared read-only with the others.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # before torch, numpy or taichi read it
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import pytest
+from filelock import FileLock
 from typer.testing import CliRunner
 
 from ninja_cli.cli import app
@@ -54,7 +65,21 @@ def cli() -> Cli:
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
     """One `roboninja train --preset tiny --precision fp32` from fresh tiny cores (read-only for
     the tests)."""
-    store = Store(tmp_path_factory.mktemp("trained") / "data")
+    if not os.environ.get("PYTEST_XDIST_WORKER"):  # one process (-n 0): nothing to share
+        store = Store(tmp_path_factory.mktemp("trained") / "data")
+        return store, _train_tiny(store)
+    shared = tmp_path_factory.getbasetemp().parent  # this run's directory, common to its workers
+    with FileLock(shared / "trained.lock"):
+        done = shared / "trained.json"
+        if done.is_file():
+            return Store(shared / "trained" / "data"), json.loads(done.read_text())
+        store = Store(shared / "trained" / "data")
+        output = _train_tiny(store)
+        done.write_text(json.dumps(output))
+    return store, output
+
+
+def _train_tiny(store: Store) -> dict:
     gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
     result = subprocess.run(
         [
@@ -73,4 +98,4 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
         timeout=900,
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    return store, json.loads(result.stdout)
+    return json.loads(result.stdout)
