@@ -96,7 +96,14 @@ def train_estimator(
     epochs: EpochsOpt = None,
     extra_cores: Annotated[
         int | None,
-        typer.Option(help="Fresh train-distribution cores added to the train split. Default: the preset's."),
+        typer.Option(help="Fresh cores added to the train split. Default: the preset's."),
+    ] = None,
+    shapes: Annotated[
+        str | None,
+        typer.Option(
+            help="The extra cores' family: spline3 (the train split's generator) or broad (one in "
+            "four of them a 5-6-knot spline, blob or 5-8-gon; no OOD generator). Default: the preset's."
+        ),
     ] = None,
     resume: ResumeOpt = True,
     tensorboard: TensorboardOpt = None,
@@ -114,7 +121,9 @@ def train_estimator(
 
     with user_errors():
         settings = _checked(
-            lambda: stage.with_overrides(stage.preset_settings(preset), epochs, extra_cores, precision)
+            lambda: stage.with_overrides(
+                stage.preset_settings(preset), epochs, extra_cores, precision, shapes
+            )
         )
         with progress_bars() as on_step:
             summary = stage.run(

@@ -1,9 +1,12 @@
 """Stage train-estimator: cores → an `estimator` version (U-Net, collision map → core mask).
 
-Trains on the train split, optionally complemented by `extra_cores` more cores drawn fresh from
-the same generator (the train split's own random streams continued past its last index, so
-they are new cores of the same distribution and never eval or OOD ones). Eval and OOD cores
-are only measured. Checkpoints every epoch in the run area; rerunning resumes.
+Trains on the train split, optionally complemented by `extra_cores` more cores drawn fresh. With
+`shapes="spline3"` they come from the train split's own generator (its random streams continued
+past its last index: new cores of the same distribution, never eval or OOD ones). With
+`shapes="broad"` three in four of them do and every fourth comes from `shapes.BROAD_FAMILY` (5- and 6-knot
+splines, free-floating blobs and 5-8-gons: no OOD generator), so the U-Net stops assuming every
+core is a 3-knot spline on the back wall. Eval and OOD cores are only measured. Checkpoints every
+epoch in the run area; rerunning resumes.
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ from ninja_cli.config import CoresConfig, ImageConfig, Preset
 from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.generate import generate_core
+from ninja_cli.geometry.polygon import CoreGeometryError, validate_core
 from ninja_cli.geometry.raster import MASK_RULE
-from ninja_cli.geometry.shapes import IN_DISTRIBUTION
+from ninja_cli.geometry.shapes import BROAD_FAMILY, IN_DISTRIBUTION, make_shape
 from ninja_cli.models import write_weights
 from ninja_cli.nets.precision import Precision, described
 from ninja_cli.nets.tensorboard import epoch_log
@@ -37,21 +41,31 @@ STAGE = "train-estimator"
 Progress = Callable[..., None]
 
 
+SHAPE_FAMILIES = ("spline3", "broad")
+
+
 @dataclass(frozen=True)
 class EstimatorSettings:
     train: TrainConfig
     extra_cores: int = 0
+    shapes: str = "spline3"  # the extra cores' family: SHAPE_FAMILIES
 
     def __post_init__(self) -> None:
         if not 0 <= self.extra_cores <= 100_000:
             raise ValueError(f"extra cores must be in [0, 100000], got {self.extra_cores}")
+        if self.shapes not in SHAPE_FAMILIES:
+            raise ValueError(f"shapes must be one of {', '.join(SHAPE_FAMILIES)}, got {self.shapes!r}")
 
 
 def preset_settings(preset: Preset) -> EstimatorSettings:
     """Epochs × steps × batch per preset; quick is sized for ~3 minutes on a 2-core CPU."""
     if preset is Preset.tiny:
-        return EstimatorSettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8), extra_cores=4)
+        return EstimatorSettings(
+            TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8), extra_cores=4, shapes="broad"
+        )
     if preset is Preset.quick:
+        # spline3, not broad: broad lifts OOD IoU@5 0.58 → 0.74 but no method cuts better in
+        # closed loop and Greedy and Non-adaptive complete less (docs/benchmarks.md, session 7)
         return EstimatorSettings(TrainConfig(epochs=14, steps_per_epoch=100, batch_size=32), extra_cores=1000)
     return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
 
@@ -64,7 +78,32 @@ class EstimatorSummary:
     metrics: dict
 
 
-def _extra_pool_cores(cores: CoreSet, n: int) -> list[np.ndarray]:
+BROAD_STREAM = 1_000_003  # the broad family's random streams: apart from every gen-cores split's
+BROAD_EVERY = 4  # one extra core in 4 is broad: at 1 in 2 the estimate before any contact shrank
+# (eval IoU@0 0.87 → 0.69) and every method but NN cut worse in closed loop
+
+
+def broad_core(seed: int, index: int, samples: int, scene) -> np.ndarray:
+    """The `index`-th extra core of the broad family (every BROAD_EVERY-th index; the others are the
+    caller's in-distribution cores), cycling through BROAD_FAMILY; an invalid draw is redrawn."""
+    category = BROAD_FAMILY[(index // BROAD_EVERY) % len(BROAD_FAMILY)]
+    for attempt in range(100):
+        rng = np.random.default_rng([seed, BROAD_STREAM, index, attempt])
+        try:
+            return validate_core(make_shape(category, rng, samples).contour, scene)
+        except CoreGeometryError:
+            continue
+    raise NinjaError(f"could not draw a valid {category} core (index {index})")
+
+
+def shape_params(shapes: str) -> dict:
+    """The extra cores' family as params: a change of its mix or categories retrains."""
+    if shapes == "spline3":
+        return {"family": shapes}
+    return {"family": shapes, "every": BROAD_EVERY, "categories": list(BROAD_FAMILY)}
+
+
+def _extra_pool_cores(cores: CoreSet, n: int, shapes: str = "spline3") -> list[np.ndarray]:
     params = cores.dataset.attrs["params"].get("cores")
     if params is None:
         raise NinjaError(f"{cores.dataset.ref} was not made by gen-cores; --extra-cores needs its generator")
@@ -77,12 +116,23 @@ def _extra_pool_cores(cores: CoreSet, n: int) -> list[np.ndarray]:
         image=cores.image,
     )
     start = config.n_train
-    return [generate_core(config, cores.scene, "train", IN_DISTRIBUTION, start + j).contour for j in range(n)]
+    if shapes == "spline3":
+        return [
+            generate_core(config, cores.scene, "train", IN_DISTRIBUTION, start + j).contour for j in range(n)
+        ]
+    out, spline = [], start
+    for j in range(n):
+        if j % BROAD_EVERY == BROAD_EVERY - 1:
+            out.append(broad_core(config.seed, j, config.contour_samples, cores.scene))
+        else:
+            out.append(generate_core(config, cores.scene, "train", IN_DISTRIBUTION, spline).contour)
+            spline += 1
+    return out
 
 
-def build_train_pool(cores: CoreSet, extra: int) -> estimation.CorePool:
+def build_train_pool(cores: CoreSet, extra: int, shapes: str = "spline3") -> estimation.CorePool:
     contours = [cores.contour(i) for i in cores.train_indices()]
-    contours += _extra_pool_cores(cores, extra) if extra else []
+    contours += _extra_pool_cores(cores, extra, shapes) if extra else []
     return estimation.build_pool(contours, cores.image, cores.scene)
 
 
@@ -126,6 +176,7 @@ def run(
     params = {
         "training": asdict(settings.train),
         "extra_cores": settings.extra_cores,
+        "shapes": shape_params(settings.shapes),
         "net": asdict(net_config),
         "targets": MASK_RULE,
     }
@@ -134,7 +185,7 @@ def run(
         return EstimatorSummary(existing.ref, 0.0, True, existing.attrs["metrics"])
     torch.manual_seed(settings.train.seed)
     net = UNet(net_config)
-    pool = build_train_pool(cores, settings.extra_cores)
+    pool = build_train_pool(cores, settings.extra_cores, settings.shapes)
     run_dir = RunDir(store, STAGE, {"cores": cores_ds.as_parent(), **params})
     checkpoint = run_dir.path / "checkpoint.pt"
     if not resume:
@@ -169,6 +220,7 @@ def run(
             image=asdict(image),
             metrics=metrics,
             extra_cores=settings.extra_cores,
+            shapes=settings.shapes,
             train_seconds=float(np.sum(history.seconds)),
             resumed_from_epoch=history.resumed_from_epoch,
         )
@@ -182,9 +234,13 @@ def with_overrides(
     epochs: int | None,
     extra_cores: int | None,
     precision: Precision | None = None,
+    shapes: str | None = None,
 ) -> EstimatorSettings:
     changes = {"epochs": epochs, "precision": precision.value if precision else None}
     train = dataclasses.replace(settings.train, **{k: v for k, v in changes.items() if v is not None})
     return dataclasses.replace(
-        settings, train=train, extra_cores=settings.extra_cores if extra_cores is None else extra_cores
+        settings,
+        train=train,
+        extra_cores=settings.extra_cores if extra_cores is None else extra_cores,
+        shapes=settings.shapes if shapes is None else shapes,
     )

@@ -19,6 +19,8 @@ import torch
 from ninja_cli import estimation, policy_learning
 from ninja_cli.config import Preset, SceneConfig, cores_preset
 from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.geometry.polygon import validate_core
+from ninja_cli.geometry.shapes import BROAD_FAMILY, OOD_CATEGORIES
 from ninja_cli.models import load_network, read_export
 from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
 from ninja_cli.nets.training import TrainConfig, fit
@@ -227,6 +229,7 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     one_line_error(cli("train-policy", "--data", "demos@v1", "--data-dir", d), "'demos' dataset")
     one_line_error(cli("train-estimator", "--device", "tpu", "--data-dir", d), "--device")
     one_line_error(cli("train-estimator", "--epochs", "0", "--data-dir", d), "epochs")
+    one_line_error(cli("train-estimator", "--shapes", "ellipse", "--data-dir", d), "spline3, broad")
     one_line_error(cli("augment-tolerance", "--tolerance-range", "-1", "--data-dir", d), "tolerance range")
     one_line_error(cli("data", "import", tmp_path, "--data-dir", other), "no config.json")
 
@@ -251,3 +254,25 @@ def test_tensorboard_event_files_are_written(cli, fresh_store: Store, tmp_path: 
     events = EventAccumulator(str(run))
     events.Reload()
     assert [s.step for s in events.Scalars("loss/train")] == [1, 2]
+
+
+def test_the_broad_family_is_valid_new_and_never_an_ood_generator(tiny_store: Store) -> None:
+    """The estimator's broader shapes: 3 in 4 in-distribution (the train split's streams continued),
+    1 in 4 from BROAD_FAMILY, each a valid core, the same on every call, none an eval or OOD core."""
+    cores = CoreSet(tiny_store.open("cores@latest"))
+    broad = train_estimator._extra_pool_cores(cores, 16, "broad")
+    spline = train_estimator._extra_pool_cores(cores, 8, "spline3")
+    assert len(broad) == 16 and broad[0].tobytes() == spline[0].tobytes()
+    assert broad[2].tobytes() == spline[2].tobytes() and broad[4].tobytes() == spline[3].tobytes()
+    again = train_estimator._extra_pool_cores(cores, 16, "broad")
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(broad, again, strict=True))
+    scene = cores.scene
+    for contour in broad:
+        validate_core(contour, scene)
+    held = {cores.contour(i).tobytes() for i in range(len(cores)) if cores.split(i) != "train"}
+    assert not held & {c.tobytes() for c in broad}
+    free = [c for c in broad[3::4] if c[:, 0].max() < 0.55]  # blobs and polygons leave the back wall
+    assert len(free) == 2  # indices 11 and 15: a blob and a polygon
+    assert set(BROAD_FAMILY).isdisjoint(OOD_CATEGORIES)
+    with pytest.raises(ValueError, match="shapes"):
+        train_estimator.EstimatorSettings(TrainConfig(), shapes="ellipse")

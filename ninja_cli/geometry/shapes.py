@@ -114,8 +114,50 @@ def ellipse_core(rng: np.random.Generator, samples: int) -> Shape:
     )
 
 
+# The estimator's broader training family (closed-loop issue): shapes the knife may meet that are
+# neither the in-distribution splines nor any OOD generator. Splines through 5 or 6 knots (the OOD
+# splines have 2 and 4), free-floating star-shaped blobs (a few Fourier modes on an anisotropic
+# radius) and free-floating convex polygons of 5-8 vertices (the OOD polygons have 3 and 4).
+# Used only to synthesize estimator training samples; never stored, never evaluated on.
+BROAD_FAMILY = ("spline5", "spline6", "blob", "polygon")
+
+
+def _free_frame(rng: np.random.Generator) -> tuple[float, float, float, float]:
+    """Centre (x_c, y_c) and semi-axes of a free-floating shape: about the OOD shapes' extent."""
+    along = rng.uniform(0.04, 0.075)
+    across = rng.uniform(0.04, 0.07)
+    centre = rng.uniform(0.02 + along, CONTOUR_LENGTH - 0.02 - along)
+    return centre, rng.uniform(-0.01, 0.02), along, across
+
+
+def blob_core(rng: np.random.Generator, samples: int) -> Shape:
+    """A free-floating star-shaped blob: an ellipse whose radius carries modes 2-4."""
+    centre, yc0, along, across = _free_frame(rng)
+    t = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
+    modes = np.arange(2, 5)
+    amp = rng.uniform(0.0, 0.18, len(modes)) / modes
+    phase = rng.uniform(0.0, 2 * np.pi, len(modes))
+    r = 1.0 + (amp[:, None] * np.cos(modes[:, None] * t[None] + phase[:, None])).sum(0)
+    xc, yc = centre + along * r * np.cos(t), yc0 + across * r * np.sin(t)
+    return Shape(_ccw(to_scene(xc, yc)), "blob", {"centre": centre, "along": along, "across": across})
+
+
+def polygon_core(rng: np.random.Generator) -> Shape:
+    """A free-floating convex polygon of 5-8 vertices, its corners sharp like the OOD polygons'."""
+    centre, yc0, along, across = _free_frame(rng)
+    n = int(rng.integers(5, 9))
+    # jittered even angles on an ellipse: convex, no vertex closer than a third of a sector
+    t = 2 * np.pi * (np.arange(n) + rng.uniform(-0.33, 0.33, n)) / n + rng.uniform(0.0, 2 * np.pi)
+    xc, yc = centre + along * np.cos(t), yc0 + across * np.sin(t)
+    return Shape(_ccw(to_scene(xc, yc)), "polygon", {"centre": centre, "along": along, "across": across})
+
+
 def make_shape(category: str, rng: np.random.Generator, samples: int) -> Shape:
     """Generate one core of `category` from `rng`."""
+    if category == "blob":
+        return blob_core(rng, samples)
+    if category == "polygon":
+        return polygon_core(rng)
     if category.startswith("spline"):
         return spline_core(rng, int(category.removeprefix("spline")), samples)
     if category == "triangle":
