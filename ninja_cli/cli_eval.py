@@ -136,6 +136,11 @@ def evaluate(
         loop = _loop(threshold, retract_steps, tolerance_increment, max_moves)
         settings = stage.RunSettings(executor, workers, ray_address, batch)
         store = open_store(data_dir)
+        models = {"estimator_ref": estimator, "policy_ref": policy, "loop": loop, "precision": precision}
+
+        def limit_for(each_env: str) -> int | None:
+            return stage.default_limit(each_env, preset) if limit is None else limit
+
         if ablate is not None:
             if ablate not in ABLATE_CHOICES:
                 raise ConfigError(f"--ablate must be one of {', '.join(ABLATE_CHOICES)}, got {ablate!r}")
@@ -150,13 +155,10 @@ def evaluate(
                     envs[0],
                     preset,
                     settings,
-                    estimator_ref=estimator,
-                    policy_ref=policy,
-                    loop=loop,
-                    precision=precision,
                     collision=rules[0],
-                    limit=stage.default_limit(envs[0], preset) if limit is None else limit,
+                    limit=limit_for(envs[0]),
                     on_step=on_step,
+                    **models,
                 )
             _report_ablation(result, store.root / "tables", json_out)
             return
@@ -173,13 +175,10 @@ def evaluate(
                         each_env,
                         preset,
                         settings,
-                        estimator_ref=estimator,
-                        policy_ref=policy,
-                        loop=loop,
-                        precision=precision,
                         collision=rule,
-                        limit=stage.default_limit(each_env, preset) if limit is None else limit,
+                        limit=limit_for(each_env),
                         on_step=on_step,
+                        **models,
                     )
                 tables = _write_tables(summary, store.root / "tables")
                 if not json_out:
