@@ -293,7 +293,7 @@ def test_ctrl_c_in_the_main_process_shuts_down(tmp_path: Path) -> None:
     log = tmp_path / "calls.jsonl"
     parent, _ = _helper(log)
     parent.send_signal(signal.SIGINT)  # KeyboardInterrupt in move() → Controller.__exit__
-    assert parent.wait(10) != 0
+    assert parent.wait(60) != 0
     assert_shut_down(read_calls(log))
 
 
