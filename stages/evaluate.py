@@ -327,7 +327,7 @@ def _episode_from(arrays: dict[str, np.ndarray]) -> Episode:
     )
 
 
-QUICK_MPM_LIMIT = 10  # cores per split: a quick MPM episode costs ~3 s per method and core on 2 cores
+QUICK_MPM_LIMIT = 10  # cores per split: 5 methods × 20 MPM episodes took 206-218 s on 2 AVX2 cores
 
 
 def default_limit(env: str, preset: Preset) -> int | None:
@@ -340,7 +340,7 @@ def spread_first(cores: CoreSet, indices: list[int], limit: int | None) -> list[
     """The first `limit` of `indices`, taken round-robin over their categories in order (the OOD
     split lists its five categories one after another: its first 10 are 2 of each, not 10
     spline2). Because gen-cores never changes the first k cores of a category when asked for
-    more, the quick set's 8 + 10 are the first cores of a 50 + 50 set."""
+    more, session 6's quick 8 + 10 are the first cores of today's 50 + 50 set."""
     if limit is None or limit <= 0 or limit >= len(indices):
         return list(indices)
     by_category: dict[str, list[int]] = {}
