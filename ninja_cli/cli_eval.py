@@ -184,7 +184,7 @@ def evaluate(
                 if not json_out:
                     _print_summary(summary, tables)
                 done.append((summary, tables))
-        index = _write_reports(store, [s for s, _ in done], report) if report is not None else None
+        index = _write_reports(store, [s for s, _ in done], report, workers) if report is not None else None
     if json_out:
         blocks = [_json_block(summary, tables) for summary, tables in done]
         if len(blocks) == 1:
@@ -278,17 +278,17 @@ def _write_tables(summary, folder: Path) -> list[Path]:
     )
 
 
-def _write_reports(store, summaries: list, folder: Path) -> Path:
+def _write_reports(store, summaries: list, folder: Path, workers: int) -> Path:
     """One evaluation: its report in `folder`. Several: one report each in `folder/<env>-<rule>/`
     and an index page linking them, so `--env geometric,mpm --collision tip,blade` keeps all four."""
     if len(summaries) == 1:
-        return _write_report(store, summaries[0].ref, folder)
+        return _write_report(store, summaries[0].ref, folder, workers)
     import html
 
     links = []
     for summary in summaries:
         name = f"{summary.env}-{summary.collision}"
-        page = _write_report(store, summary.ref, folder / name)
+        page = _write_report(store, summary.ref, folder / name, workers)
         links.append(
             f'<li><a href="{name}/{page.name}">{html.escape(summary.ref)}</a>: {summary.env} env, '
             f"{summary.collision} collisions</li>"
@@ -301,7 +301,7 @@ def _write_reports(store, summaries: list, folder: Path) -> Path:
     return index
 
 
-def _write_report(store, ref: str, folder: Path) -> Path:
+def _write_report(store, ref: str, folder: Path, workers: int) -> Path:
     from ninja_cli.report.html_report import write_report
     from ninja_cli.report.plots import parent_cores
 
@@ -312,7 +312,12 @@ def _write_report(store, ref: str, folder: Path) -> Path:
     ablations = sorted((store.root / "tables").glob(f"ablation-*-{ds.attrs['env']}.png"))
     with progress_bars() as on_step:
         return write_report(
-            ds, cores, folder, ablations, on_step=lambda done, total: on_step("report", done, total)
+            ds,
+            cores,
+            folder,
+            ablations,
+            on_step=lambda done, total: on_step("report", done, total),
+            workers=workers,
         )
 
 

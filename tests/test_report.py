@@ -23,6 +23,7 @@ from ninja_cli.config import Preset, SceneConfig, cores_preset
 from ninja_cli.episode_metrics import METRIC_NAMES
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.raster import rasterize
+from ninja_cli.report import html_report
 from ninja_cli.report.episode_plots import (
     PANEL_DPI,
     PANEL_INCHES,
@@ -261,6 +262,21 @@ def test_report_counts_its_progress(report: Report) -> None:
     """on_step sees every figure, ending at total."""
     total = len(Evaluation(report.dataset)) + 1
     assert report.steps == [(k, total) for k in range(1, total + 1)]
+
+
+def test_figures_drawn_by_workers_are_the_ones_drawn_here(
+    report: Report, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two worker processes, one figure per job: the same files, byte for byte, and every
+    figure counted once."""
+    monkeypatch.setattr(html_report, "PAGES_PER_JOB", 1)
+    steps: list[tuple[int, int]] = []
+    write_report(report.dataset, report.cores, tmp_path, on_step=lambda d, t: steps.append((d, t)), workers=2)
+    here = sorted((report.index.parent / "episodes").glob("*.png"))
+    assert len(here) == len(Evaluation(report.dataset)) > 1
+    for figure in here:
+        assert (tmp_path / "episodes" / figure.name).read_bytes() == figure.read_bytes(), figure.name
+    assert [d for d, _ in steps] == list(range(1, len(here) + 2))
 
 
 @pytest.fixture(scope="module")

@@ -182,8 +182,10 @@ def _draw_iteration(
 ) -> None:
     scene, image, it = ev.scene, ev.image, its[i]
     (x0, y0), (x1, y1) = scene.meat_lower, scene.meat_upper
-    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fc=MEAT, ec=MEAT_EDGE, lw=1.0, zorder=0))
-    ax.add_patch(Polygon(cores.contour(episode.core_index), closed=True, color=TRUE_CORE, lw=0, zorder=1))
+    # add_artist, not add_patch: the limits are set below, and updating them from a core's
+    # hundreds of vertices was a sixth of a page's drawing time
+    ax.add_artist(Rectangle((x0, y0), x1 - x0, y1 - y0, fc=MEAT, ec=MEAT_EDGE, lw=1.0, zorder=0))
+    ax.add_artist(Polygon(cores.contour(episode.core_index), closed=True, color=TRUE_CORE, lw=0, zorder=1))
     estimate = _estimate_for(episode, it)
     if estimate is not None and estimate.any():
         ax.imshow(
@@ -257,7 +259,17 @@ def plot_episode(ev: Evaluation, e: int, cores: CoreSet, path: Path) -> Path:
         fontsize=9,
     )
     fig.legend(handles=LEGEND, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, legend_inches / height, 1, 1 - title_inches / height), pad=0.4)
+    # a fixed layout, not tight_layout: the panels carry no ticks, so the margins are known, and
+    # tight_layout cost a seventh of a page's drawing time
+    panel_title = 0.22 / PANEL_INCHES  # room for a panel's title, as a share of a panel
+    fig.subplots_adjust(
+        left=0.04 / cols,
+        right=1 - 0.04 / cols,
+        bottom=legend_inches / height,
+        top=1 - (title_inches + 0.22) / height,
+        wspace=0.06,
+        hspace=panel_title * 1.4,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=PANEL_DPI)
     plt.close(fig)

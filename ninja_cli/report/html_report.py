@@ -14,7 +14,7 @@ import json
 import math
 import re
 import shutil
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from urllib.parse import quote
 
@@ -31,7 +31,8 @@ from ninja_cli.report.episode_plots import (
     table_value,
 )
 from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell, label
-from ninja_cli.store.store import Dataset
+from ninja_cli.store.store import Dataset, open_version_group
+from ninja_cli.workers import spawn_pool
 
 HIGHER_IS_BETTER = frozenset({"completion", "cut_mass"})  # Table I's ↑ columns; the rest are ↓
 SUMMARY = "summary.png"
@@ -239,15 +240,55 @@ def _index_page(ev: Evaluation, cores: CoreSet, names: list[str], extra: list[st
     return _page(f"Evaluation {ds.ref}", body)
 
 
+PAGES_PER_JOB = 25  # episode figures one worker draws per job: progress stays live, and opening
+# the datasets again (per job) costs far less than 25 figures
+
+
+def _draw_figures(ev: Evaluation, cores: CoreSet, paths: list[Path], workers: int) -> Iterator[int]:
+    """Draw episode e's figure into paths[e]; yield how many were drawn as they finish."""
+    if workers <= 1 or len(paths) <= PAGES_PER_JOB:
+        for e, path in enumerate(paths):
+            plot_episode(ev, e, cores, path)
+            yield 1
+        return
+    at = _located(ev.dataset), _located(cores.dataset)
+    jobs = [
+        (*at, [(e, str(paths[e])) for e in range(k, min(k + PAGES_PER_JOB, len(paths)))])
+        for k in range(0, len(paths), PAGES_PER_JOB)
+    ]
+    with spawn_pool(min(workers, len(jobs))) as pool:
+        yield from pool.imap_unordered(_draw_job, jobs)
+
+
+def _located(ds: Dataset) -> tuple[str, int, str]:
+    return ds.kind, ds.version, str(ds.path)
+
+
+def _reopened(kind: str, version: int, path: str) -> Dataset:
+    return Dataset(kind, version, Path(path), open_version_group(Path(path), kind, f"{kind}@v{version}"))
+
+
+def _draw_job(job: tuple[tuple[str, int, str], tuple[str, int, str], list[tuple[int, str]]]) -> int:
+    """A worker's share of the figures; it opens the datasets itself from their locations."""
+    ev_at, cores_at, figures = job
+    ev, cores = Evaluation(_reopened(*ev_at)), CoreSet(_reopened(*cores_at))
+    for e, path in figures:
+        plot_episode(ev, e, cores, Path(path))
+    return len(figures)
+
+
 def write_report(
     ds: Dataset,
     cores: CoreSet,
     out: Path,
     extra_figures: Sequence[Path] = (),
     on_step: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> Path:
     """Write the report into `out` (created if needed; an earlier report's files are
-    overwritten) and return its index.html. `on_step(done, total)` counts the figures drawn."""
+    overwritten) and return its index.html. `on_step(done, total)` counts the figures drawn.
+    `workers` > 1 draws the episode figures in that many processes (a geometric-env table
+    at 50 + 50 cores has 500 of them, ~0.35 s each)."""
     missing = [str(p) for p in extra_figures if not Path(p).is_file()]
     if missing:
         raise NinjaError(f"extra figure(s) not found: {', '.join(missing)}")
@@ -263,11 +304,13 @@ def write_report(
     if on_step:
         on_step(1, total)
     names = _page_names(ev)
-    for e, name in enumerate(names):
-        plot_episode(ev, e, cores, pages / f"{name}.png")
-        (pages / f"{name}.html").write_text(_episode_page(ev, ev.episode(e), cores, names), encoding="utf-8")
+    done = 1
+    for drawn in _draw_figures(ev, cores, [pages / f"{name}.png" for name in names], workers):
+        done += drawn
         if on_step:
-            on_step(e + 2, total)
+            on_step(done, total)
+    for e, name in enumerate(names):
+        (pages / f"{name}.html").write_text(_episode_page(ev, ev.episode(e), cores, names), encoding="utf-8")
     extra = _copy_figures([Path(p) for p in extra_figures], figures)
     index = out / "index.html"
     index.write_text(_index_page(ev, cores, names, extra), encoding="utf-8")
