@@ -189,7 +189,11 @@ def train_policy(
     ] = None,
     seed: Annotated[
         int | None,
-        typer.Option(help="--kind rl: first seed (paper: 3 seeds from it, the best kept). Default: 0."),
+        typer.Option(
+            help="Random seed. adaptive / non_adaptive: initial weights and batch order (train one"
+            " policy per seed to measure their spread). --kind rl: the first seed (paper: 3 seeds"
+            " from it, the best kept). Default: 0."
+        ),
     ] = None,
     preset: PresetOpt = Preset.quick,
     epochs: EpochsOpt = None,
@@ -235,7 +239,7 @@ def train_policy(
             return
         given = [
             name
-            for name, value in (("--cores", cores), ("--estimator", estimator), ("--seed", seed))
+            for name, value in (("--cores", cores), ("--estimator", estimator))
             if value is not None
         ]
         if given:
@@ -245,7 +249,9 @@ def train_policy(
 
         store = open_store(data_dir)
         data_ref = _policy_data(store, data, kind.value if kind else None)
-        settings = _checked(lambda: stage.with_overrides(stage.preset_settings(preset), epochs, precision))
+        settings = _checked(
+            lambda: stage.with_overrides(stage.preset_settings(preset), epochs, precision, seed)
+        )
         with progress_bars() as on_step:
             summary = stage.run(
                 store,

@@ -159,8 +159,13 @@ def run(
 
 
 def with_overrides(
-    settings: PolicySettings, epochs: int | None, precision: Precision | None = None
+    settings: PolicySettings,
+    epochs: int | None,
+    precision: Precision | None = None,
+    seed: int | None = None,
 ) -> PolicySettings:
-    changes = {"epochs": epochs, "precision": precision.value if precision else None}
+    """`seed`: the network's initial weights and the batches' order (the held-out demos do not
+    change with it, so seeds differ only in training), recorded in params."""
+    changes = {"epochs": epochs, "precision": precision.value if precision else None, "seed": seed}
     train = dataclasses.replace(settings.train, **{k: v for k, v in changes.items() if v is not None})
     return dataclasses.replace(settings, train=train)

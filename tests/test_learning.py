@@ -185,6 +185,23 @@ def test_killed_training_resumes_to_the_same_weights(
     assert not list(runs.glob(f"{stage}-*"))  # the run area is gone once committed
 
 
+def test_a_policy_seed_is_its_own_version(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
+    """--seed on an imitation policy: a new version with that seed in its params and other
+    weights; the same seed again reuses it."""
+    source, _ = trained
+    root = tmp_path / "store"
+    subprocess.run(["cp", "-r", str(source.root), str(root)], check=True)
+    args = ("train-policy", "--data", "policy-data@v1", "--preset", "tiny", "--data-dir", root)
+    zero, one = cli.json(*args, "--seed", "0"), cli.json(*args, "--seed", "1")
+    store = Store(root)
+    a, b = store.open(zero["ref"]), store.open(one["ref"])
+    assert a.ref != b.ref
+    assert a.attrs["params"]["training"]["seed"] == 0 and b.attrs["params"]["training"]["seed"] == 1
+    first = a.attrs["tensors"][0]
+    assert not np.array_equal(a.group[f"weights/{first}"][...], b.group[f"weights/{first}"][...])
+    assert cli.json(*args, "--seed", "1")["ref"] == b.ref
+
+
 def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     store, _ = trained
     d = store.root
