@@ -138,7 +138,9 @@ def train_estimator(
     if json_out:
         emit_json({"ref": summary.ref, "seconds": summary.seconds, "metrics": summary.metrics})
         return
-    table = Table("split", *(f"IoU k={k}" for k in ("0", "3", "5", "9")), "front error k=5 (mm)")
+    table = Table(
+        "split", *(f"IoU k={k}" for k in ("0", "3", "5", "9")), "front error k=5 (mm)", "under-cover k=5 (mm)"
+    )
     for split in ("eval", "ood"):
         for name, metrics in (
             (split, summary.metrics.get(split)),
@@ -149,6 +151,8 @@ def train_estimator(
                     name,
                     *(f"{metrics['iou'][k]:.3f}" for k in ("0", "3", "5", "9")),
                     f"{metrics['front_error_mm']['5']:.2f}",
+                    # versions trained before the under-cover metric have none
+                    f"{metrics['under_cover_mm']['5']:.2f}" if "under_cover_mm" in metrics else "—",
                 )
     out.print(table)
     out.print(
@@ -238,9 +242,7 @@ def train_policy(
             )
             return
         given = [
-            name
-            for name, value in (("--cores", cores), ("--estimator", estimator))
-            if value is not None
+            name for name, value in (("--cores", cores), ("--estimator", estimator)) if value is not None
         ]
         if given:
             verb = "apply" if len(given) > 1 else "applies"

@@ -113,20 +113,20 @@ def iou(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
 
 
-def front_error(pred: np.ndarray, true: np.ndarray, image: ImageConfig, scene: SceneConfig) -> np.ndarray:
-    """Mean |x_front(pred) − x_front(true)| per sample over the image rows inside the block's
-    height, scene units. A row's front is its leftmost core pixel's centre; a row without core
-    has its front at the block's back face (the knife may cut all the way through there)."""
+def front_offsets(pred: np.ndarray, true: np.ndarray, image: ImageConfig, scene: SceneConfig) -> np.ndarray:
+    """(B, rows) x_front(pred) − x_front(true) over the image rows inside the block's height,
+    scene units. A row's front is its leftmost core pixel's centre; a row without core has its
+    front at the block's back face (the knife may cut all the way through there). Positive: the
+    estimate's front lies behind the true one, so a path planned along it cuts into the core."""
     x, y = pixel_centres(image)
     rows = (y[:, 0] >= scene.meat_lower[1]) & (y[:, 0] <= scene.meat_upper[1])
     xs = x[0]
 
     def front(masks: np.ndarray) -> np.ndarray:
         m = masks[:, rows]
-        first = np.where(m.any(-1), xs[np.argmax(m, -1)], scene.meat_upper[0])
-        return first
+        return np.where(m.any(-1), xs[np.argmax(m, -1)], scene.meat_upper[0])
 
-    return np.abs(front(pred) - front(true)).mean(1)
+    return front(pred) - front(true)
 
 
 def evaluate(
@@ -140,17 +140,20 @@ def evaluate(
     seed: int = 0,
     threshold: float = images.CORE_THRESHOLD,
 ) -> dict[str, dict[str, float]]:
-    """{"iou": {k: …}, "front_error_mm": {k: …}} over every core × `draws` draws of k points.
+    """{"iou": {k: …}, "front_error_mm": {k: …}, "under_cover_mm": {k: …}} over every core ×
+    `draws` draws of k points. The under-cover is the mean positive front offset, the unsafe half
+    of the front error: an estimator can lower the front error by trading over-cover (lost
+    yield) for under-cover (collisions), as the broad family did (docs/benchmarks.md).
 
     With `prior` (a P(core) image) the estimate ignores the points: what one knows with no
     collision at all, the bar an estimator must clear.
     """
     generator = torch.Generator().manual_seed(seed)
     mm = 1000.0 * scene.meters_per_unit
-    out: dict[str, dict[str, float]] = {"iou": {}, "front_error_mm": {}}
+    out: dict[str, dict[str, float]] = {"iou": {}, "front_error_mm": {}, "under_cover_mm": {}}
     true = pool.masks.numpy() > 0.5
     for k in ks:
-        ious, fronts = [], []
+        ious, fronts, unders = [], [], []
         for _ in range(draws):
             core = torch.arange(len(pool))
             points, valid = sample_points(pool, core, torch.full((len(pool),), k), generator)
@@ -160,7 +163,10 @@ def evaluate(
                 p = prior[None].expand(len(pool), -1, -1)
             pred = images.core_from_probability(p.cpu().numpy(), threshold)
             ious.append(iou(pred, true))
-            fronts.append(front_error(pred, true, estimator.image, scene) * mm)
+            offsets = front_offsets(pred, true, estimator.image, scene) * mm
+            fronts.append(np.abs(offsets).mean(1))
+            unders.append(np.clip(offsets, 0.0, None).mean(1))
         out["iou"][str(k)] = float(np.mean(ious))
         out["front_error_mm"][str(k)] = float(np.mean(fronts))
+        out["under_cover_mm"][str(k)] = float(np.mean(unders))
     return out

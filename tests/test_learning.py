@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from ninja_cli import estimation, policy_learning
-from ninja_cli.config import Preset, SceneConfig, cores_preset
+from ninja_cli.config import ImageConfig, Preset, SceneConfig, cores_preset
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.polygon import validate_core
 from ninja_cli.geometry.shapes import BROAD_FAMILY, OOD_CATEGORIES
@@ -126,12 +126,25 @@ def test_plots_draw_estimator_and_policy(trained: tuple[Store, dict], cli, tmp_p
         assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
 
 
+def test_front_offsets_are_positive_where_the_estimate_lies_behind_the_core() -> None:
+    """An estimate two pixels behind the true front is under-cover (+2 px on every row with
+    core); two pixels ahead is over-cover (−2 px)."""
+    image, scene = ImageConfig(), SceneConfig()
+    true, behind, ahead = np.zeros((3, 1, image.resolution, image.resolution), bool)
+    true[0, :, 30:], behind[0, :, 32:], ahead[0, :, 28:] = True, True, True
+    h = (image.x_range[1] - image.x_range[0]) / image.resolution
+    assert np.allclose(estimation.front_offsets(behind, true, image, scene), 2 * h)
+    assert np.allclose(estimation.front_offsets(ahead, true, image, scene), -2 * h)
+
+
 def test_json_keys_of_the_training_stages(trained: tuple[Store, dict]) -> None:
     store, _ = trained
     metrics = store.open("estimator@v1").attrs["metrics"]
     for split in ("eval", "ood"):
         assert set(metrics[split]["iou"]) == {"0", "3", "5", "9"}
         assert set(metrics[split]["front_error_mm"]) == {"0", "3", "5", "9"}
+        for k, under in metrics[split]["under_cover_mm"].items():
+            assert 0 <= under <= metrics[split]["front_error_mm"][k]
         assert split in metrics["prior"]
     validation = store.open("policy@v1").attrs["validation"]
     assert set(validation["eval"]) == {"0", "0.005", "0.01", "0.015", "0.02"}

@@ -191,7 +191,9 @@ def test_cli_trains_an_rl_policy_and_rejects_options_of_other_kinds(rl_store: St
     assert rl_store.open(result["ref"]).attrs["kind"] == "rl"
     one_line_error(cli("train-policy", "--kind", "rl", "--data", "policy-data@v1", "--data-dir", d), "--data")
     one_line_error(cli("train-policy", "--cores", "cores@v1", "--data-dir", d), "--kind rl only")
-    one_line_error(cli("train-policy", "--seed", "2", "--cores", "cores@v1", "--data-dir", d), "--cores applies")
+    one_line_error(
+        cli("train-policy", "--seed", "2", "--cores", "cores@v1", "--data-dir", d), "--cores applies"
+    )
     one_line_error(
         cli("data", "export", result["ref"], str(d / "out"), "--data-dir", d), "RL baseline", "evaluate"
     )
