@@ -64,11 +64,15 @@ class RLSettings:
     learning_rate: float = 3e-4
     gamma: float = 0.99
     tau: float = 0.005
+    train_freq: int = 1  # environment steps between gradient phases
+    gradient_steps: int = 1  # gradient steps per phase: the replay ratio is their quotient
     env: EnvConfig = field(default_factory=EnvConfig)
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.seeds < 1 or self.held_out < 0:
             raise ValueError("RL training needs steps ≥ 1, seeds ≥ 1 and held-out cores ≥ 0")
+        if self.train_freq < 1 or self.gradient_steps < 1:
+            raise ValueError("RL training needs train_freq ≥ 1 and gradient_steps ≥ 1")
         if not 0 <= self.learning_starts < self.steps:
             raise ValueError(f"learning_starts must be in [0, steps), got {self.learning_starts}")
 
@@ -189,6 +193,8 @@ def train_seed(
         batch_size=settings.batch_size,
         tau=settings.tau,
         gamma=settings.gamma,
+        train_freq=settings.train_freq,
+        gradient_steps=settings.gradient_steps,
         policy_kwargs=policy_kwargs(net),
         seed=seed,
         device=device,
