@@ -1,0 +1,78 @@
+"""What one SAC gradient step costs: the RL baseline's budget is mostly these steps.
+
+    python benchmarks/sac_step.py                      # batches 64, 128, 256 at 32 px, one thread
+    python benchmarks/sac_step.py --resolution 64 --batches 128 --threads 2
+
+SB3's SAC with our networks (`rl.networks`) on random observations of the training env's shape:
+the buffer is filled, then `train(gradient_steps=N)` is timed. The first batch size is the
+reference; each other's cost is printed as a ratio to it, beside the ratio of the batch sizes
+(a ratio well below the batch ratio means the step is bound by per-call overhead, not compute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.sac.policies import SACPolicy
+
+from ninja_cli.rl.networks import SACNetConfig, action_space, observation_space, policy_kwargs
+
+
+class RandomImages(gym.Env):
+    """Observations of the cutting env's shape and range; no physics, no reward."""
+
+    def __init__(self, resolution: int) -> None:
+        self.observation_space = observation_space(resolution)
+        self.action_space = action_space()
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def step_seconds(resolution: int, batch: int, steps: int) -> float:
+    model = SAC(
+        SACPolicy,
+        RandomImages(resolution),
+        buffer_size=4 * batch + 1000,
+        learning_starts=4 * batch,
+        batch_size=batch,
+        policy_kwargs=policy_kwargs(SACNetConfig(resolution=resolution)),
+        seed=0,
+        device="cpu",
+    )
+    model.learn(4 * batch + 10)  # fills the buffer (and warms the kernels up)
+    t0 = time.perf_counter()
+    model.train(gradient_steps=steps, batch_size=batch)
+    return (time.perf_counter() - t0) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--resolution", type=int, default=32, help="the quick preset's RL image size")
+    parser.add_argument("--batches", default="64,128,256", help="the first is the reference")
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=1, help="the RL stage runs on one")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    batches = [int(b) for b in args.batches.split(",")]
+    print(f"SAC gradient step, {args.resolution} px, {args.threads} torch thread(s), {args.steps} steps each")
+    reference = None
+    for batch in batches:
+        seconds = step_seconds(args.resolution, batch, args.steps)
+        reference = reference or (batch, seconds)
+        print(
+            f"  batch {batch:4d}: {1000 * seconds:6.1f} ms a step, ×{seconds / reference[1]:.2f} batch"
+            f" {reference[0]}'s time for ×{batch / reference[0]:.0f} its samples"
+        )
+
+
+if __name__ == "__main__":
+    main()
