@@ -371,7 +371,11 @@ def train(
     preset: PresetOpt = Preset.quick,
     cores: Annotated[str, typer.Option(help="Cores to train on.")] = "cores@latest",
     workers: Annotated[
-        int, typer.Option(help="Parallel optimize-demos workers (processes or Ray tasks).")
+        int,
+        typer.Option(
+            help="Parallel optimize-demos workers (processes or Ray tasks). With 2 or more, the"
+            " non-adaptive and RL policies also train side by side, one core each."
+        ),
     ] = 1,
     executor: Annotated[
         Executor, typer.Option(help="Where optimize-demos runs: local processes or Ray.")

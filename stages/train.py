@@ -6,6 +6,10 @@ committed version is not run again (like `dvc repro`): its version is reused, so
 identical call does no work and an interrupted one picks up where it stopped (each long
 supervised stage also resumes inside). The adaptive policy is trained last, so on a fresh store
 `policy@latest` is RoboNinja's policy; `roboninja evaluate` picks each method's policy by kind.
+
+With `--workers` ≥ 2 on the CPU the non-adaptive and RL policies train side by side, one
+process and one torch thread each: SAC runs on one thread anyway (`train_rl.CPU_THREADS`), so
+sequentially the second core idled for the whole RL stage, a third of `roboninja train`.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import torch
 from ninja_cli.augment import AugmentConfig
 from ninja_cli.config import Precision, Preset
 from ninja_cli.demos import DemoSet
+from ninja_cli.executors import run_jobs
 from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.models import check_same_resolution, image_of
 from stages import augment_tolerance, optimize_demos, train_estimator, train_policy, train_rl
@@ -49,6 +54,70 @@ def augment_preset(preset: Preset, adaptive: bool) -> AugmentConfig:
     iteration 10, far from converged; quick samples the last 10, paper the original's 50."""
     last = {Preset.tiny: 3, Preset.quick: 10, Preset.paper: 50}[preset]
     return AugmentConfig(last_iterations=last, adaptive=adaptive)
+
+
+class _Calls:
+    """`progress.put(message)` → `on_step(*message)`, for a job run in this process."""
+
+    def __init__(self, on_step: Progress | None) -> None:
+        self.on_step = on_step
+
+    def put(self, message: tuple) -> None:
+        if self.on_step:
+            self.on_step(*message)
+
+
+POLICY_THREADS = 1  # each of the two policies trained side by side gets one core
+
+
+def policy_job(
+    name: str,
+    root: str,
+    cores_ref: str,
+    estimator_ref: str,
+    data_ref: str | None,
+    preset: Preset,
+    precision: Precision,
+    device: str,
+    tensorboard: Path | None,
+    progress,
+    threads: int | None = None,
+) -> StageRow:
+    """Train (or reuse) one policy and return its row. A job for `executors.run_jobs`, so the
+    non-adaptive and RL policies can train side by side in two processes; `threads` bounds
+    this process's torch threads (RL always runs on one, `train_rl.CPU_THREADS`)."""
+    from ninja_cli.store import Store
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    store = Store(root)
+
+    def on_step(*message) -> None:
+        progress.put(message)
+
+    if name == "rl":
+        rl = train_rl.run(
+            store,
+            cores_ref,
+            estimator_ref,
+            train_rl.preset_settings(preset),
+            device=torch.device(device),
+            precision=precision,
+            on_step=on_step,
+        )
+        cut = rl.validation.get("eval", {}).get("cut_mass")
+        return StageRow("train-policy rl", rl.ref, rl.reused, rl.seconds, "eval cut mass", cut)
+    assert data_ref is not None
+    pol = train_policy.run(
+        store,
+        data_ref,
+        train_policy.with_overrides(train_policy.preset_settings(preset), None, precision),
+        device=torch.device(device),
+        tensorboard=tensorboard,
+        on_step=on_step,
+    )
+    free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free")
+    return StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
 
 
 def run(
@@ -140,35 +209,40 @@ def run(
         if "eval" in est.metrics
         else StageRow("train-estimator", est.ref, est.reused, est.seconds, "eval IoU k=5", None)
     )
-    for i, name in enumerate(("non_adaptive", "rl", "adaptive")):  # adaptive last: it is `@latest`
-        stage_progress(f"train-policy {name}", 4 + i)
-        if name == "rl":
-            rl = train_rl.run(
-                store,
-                cores_ds.ref,
-                est.ref,
-                train_rl.preset_settings(preset),
-                device=device,
-                precision=precision,
-                on_step=on_step,
+    jobs = {
+        name: {
+            "name": name,
+            "root": str(store.root),
+            "cores_ref": cores_ds.ref,
+            "estimator_ref": est.ref,
+            "data_ref": data_refs.get(name),
+            "preset": preset,
+            "precision": precision,
+            "device": str(device),
+            "tensorboard": tensorboard,
+        }
+        for name in ("non_adaptive", "rl", "adaptive")
+    }
+    side_by_side = demo_settings.workers >= 2 and device.type == "cpu"
+    if side_by_side:
+        stage_progress("train-policy non_adaptive + rl", 4)
+        report = (lambda message: on_step(*message)) if on_step else None
+        rows = {
+            job["name"]: row
+            for job, row in run_jobs(
+                policy_job,
+                [{**jobs["non_adaptive"], "threads": POLICY_THREADS}, jobs["rl"]],
+                workers=2,
+                on_progress=report,
             )
-            cut = rl.validation.get("eval", {}).get("cut_mass")
-            summary.stages.append(
-                StageRow("train-policy rl", rl.ref, rl.reused, rl.seconds, "eval cut mass", cut)
-            )
-            continue
-        pol = train_policy.run(
-            store,
-            data_refs[name],
-            train_policy.with_overrides(train_policy.preset_settings(preset), None, precision),
-            device=device,
-            tensorboard=tensorboard,
-            on_step=on_step,
-        )
-        free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free")
-        summary.stages.append(
-            StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
-        )
+        }
+        summary.stages += [rows["non_adaptive"], rows["rl"]]
+    else:
+        for i, name in enumerate(("non_adaptive", "rl")):
+            stage_progress(f"train-policy {name}", 4 + i)
+            summary.stages.append(policy_job(**jobs[name], progress=_Calls(on_step)))
+    stage_progress("train-policy adaptive", 6)  # last, on every core: it is `@latest`
+    summary.stages.append(policy_job(**jobs["adaptive"], progress=_Calls(on_step)))
     stage_progress("done", 7)
     summary.seconds = time.perf_counter() - t_all
     return summary
