@@ -105,6 +105,13 @@ def train_estimator(
             "four of them a 5-6-knot spline, blob or 5-8-gon; no OOD generator). Default: the preset's."
         ),
     ] = None,
+    core_weight: Annotated[
+        float | None,
+        typer.Option(
+            help="BCE weight of core pixels: above 1 the mask (P(core) ≥ 1 − S_thr) covers more of"
+            " what the net is unsure of, so a path along it cuts into the core less. Default: the preset's."
+        ),
+    ] = None,
     resume: ResumeOpt = True,
     tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
@@ -122,7 +129,7 @@ def train_estimator(
     with user_errors():
         settings = _checked(
             lambda: stage.with_overrides(
-                stage.preset_settings(preset), epochs, extra_cores, precision, shapes
+                stage.preset_settings(preset), epochs, extra_cores, precision, shapes, core_weight
             )
         )
         with progress_bars() as on_step:

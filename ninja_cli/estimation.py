@@ -71,8 +71,13 @@ def batch_maker(pool: CorePool, image: ImageConfig):
     return make_batch
 
 
-def bce_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    return nn.functional.binary_cross_entropy_with_logits(logits, target)
+def bce_loss(logits: torch.Tensor, target: torch.Tensor, core_weight: float = 1.0) -> torch.Tensor:
+    """BCE with core pixels weighted `core_weight` (pos_weight). A mask is core only where
+    P(core) ≥ 1 − S_thr = 0.7, so an unweighted estimator leaves out every pixel it is less
+    sure of and under-covers; a weight w moves that boundary to the pixels whose unweighted odds
+    of core are 7 / (3 w) (w = 2: P ≈ 0.54)."""
+    weight = None if core_weight == 1.0 else torch.tensor(core_weight, device=logits.device)
+    return nn.functional.binary_cross_entropy_with_logits(logits, target, pos_weight=weight)
 
 
 class Estimator:

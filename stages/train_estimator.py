@@ -12,6 +12,7 @@ epoch in the run area; rerunning resumes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -49,8 +50,11 @@ class EstimatorSettings:
     train: TrainConfig
     extra_cores: int = 0
     shapes: str = "spline3"  # the extra cores' family: SHAPE_FAMILIES
+    core_weight: float = 1.0  # BCE weight of core pixels (`estimation.bce_loss`)
 
     def __post_init__(self) -> None:
+        if not 0.1 <= self.core_weight <= 10.0:
+            raise ValueError(f"core weight must be in [0.1, 10], got {self.core_weight}")
         if not 0 <= self.extra_cores <= 100_000:
             raise ValueError(f"extra cores must be in [0, 100000], got {self.extra_cores}")
         if self.shapes not in SHAPE_FAMILIES:
@@ -177,6 +181,7 @@ def run(
         "training": asdict(settings.train),
         "extra_cores": settings.extra_cores,
         "shapes": shape_params(settings.shapes),
+        "core_weight": settings.core_weight,
         "net": asdict(net_config),
         "targets": MASK_RULE,
     }
@@ -201,7 +206,7 @@ def run(
             net,
             settings.train,
             estimation.batch_maker(pool, image),
-            estimation.bce_loss,
+            functools.partial(estimation.bce_loss, core_weight=settings.core_weight),
             device=device,
             checkpoint=checkpoint,
             on_epoch=epoch_done,
@@ -235,6 +240,7 @@ def with_overrides(
     extra_cores: int | None,
     precision: Precision | None = None,
     shapes: str | None = None,
+    core_weight: float | None = None,
 ) -> EstimatorSettings:
     changes = {"epochs": epochs, "precision": precision.value if precision else None}
     train = dataclasses.replace(settings.train, **{k: v for k, v in changes.items() if v is not None})
@@ -243,4 +249,5 @@ def with_overrides(
         train=train,
         extra_cores=settings.extra_cores if extra_cores is None else extra_cores,
         shapes=settings.shapes if shapes is None else shapes,
+        core_weight=settings.core_weight if core_weight is None else core_weight,
     )

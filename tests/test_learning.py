@@ -180,6 +180,13 @@ def test_plots_draw_estimator_and_policy(trained: tuple[Store, dict], cli, tmp_p
         assert png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 20_000
 
 
+def test_the_core_weight_scales_the_loss_of_core_pixels_only() -> None:
+    logits = torch.linspace(-3, 3, 50).reshape(1, 1, 5, 10)
+    core, free = torch.ones_like(logits), torch.zeros_like(logits)
+    assert torch.allclose(estimation.bce_loss(logits, core, 2.0), 2 * estimation.bce_loss(logits, core))
+    assert torch.allclose(estimation.bce_loss(logits, free, 2.0), estimation.bce_loss(logits, free))
+
+
 def test_front_offsets_are_positive_where_the_estimate_lies_behind_the_core() -> None:
     """An estimate two pixels behind the true front is under-cover (+2 px on every row with
     core); two pixels ahead is over-cover (−2 px)."""
@@ -314,6 +321,7 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     one_line_error(cli("train-estimator", "--device", "tpu", "--data-dir", d), "--device")
     one_line_error(cli("train-estimator", "--epochs", "0", "--data-dir", d), "epochs")
     one_line_error(cli("train-estimator", "--shapes", "ellipse", "--data-dir", d), "spline3, broad")
+    one_line_error(cli("train-estimator", "--core-weight", "0", "--data-dir", d), "core weight")
     one_line_error(cli("augment-tolerance", "--tolerance-range", "-1", "--data-dir", d), "tolerance range")
     one_line_error(cli("data", "import", tmp_path, "--data-dir", other), "no config.json")
 
