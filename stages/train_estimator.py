@@ -62,15 +62,26 @@ class EstimatorSettings:
 
 
 def preset_settings(preset: Preset) -> EstimatorSettings:
-    """Epochs × steps × batch per preset; quick is sized for ~3 minutes on a 2-core CPU."""
+    """Epochs × steps × batch per preset; quick: ~10 minutes on 2 AVX2-only cores in float32, ~3
+    where bf16 units pay."""
     if preset is Preset.tiny:
         return EstimatorSettings(
-            TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8), extra_cores=4, shapes="broad"
+            TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8),
+            extra_cores=4,
+            shapes="broad",
+            core_weight=2.0,
         )
     if preset is Preset.quick:
-        # spline3, not broad: broad lifts OOD IoU@5 0.58 → 0.74 but no method cuts better in
-        # closed loop and Greedy and Non-adaptive complete less (docs/benchmarks.md, session 7)
-        return EstimatorSettings(TrainConfig(epochs=14, steps_per_epoch=100, batch_size=32), extra_cores=1000)
+        # broad with core weight 2: OOD IoU@5 0.555 → 0.740, front error 16.5 → 6.7 mm, eval IoU@5
+        # 0.933 → 0.934; in closed loop NN completes 0.34 / 0.50 (was 0.10 / 0.10), RL and
+        # Non-adaptive more, RoboNinja all cores with fewer collisions but 0.01 less cut. Broad
+        # alone under-covered and Greedy collided (docs/benchmarks.md, session 8)
+        return EstimatorSettings(
+            TrainConfig(epochs=14, steps_per_epoch=100, batch_size=32),
+            extra_cores=1000,
+            shapes="broad",
+            core_weight=2.0,
+        )
     return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
 
 
