@@ -68,6 +68,10 @@ def run_jobs(
                     yield job, handle.get()
             if pending:
                 pending[0][1].wait(0.2)
+        # let the workers exit on their own: a terminated worker that had imported numcodecs
+        # (a job that commits to the store) leaves a semaphore the resource tracker warns of
+        pool.close()
+        pool.join()
 
 
 def _use_token_auth_if_available() -> None:
