@@ -14,6 +14,7 @@ long move.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import threading
 import time
@@ -225,6 +226,10 @@ class FakeSensorFactory:
 
 def _main(log: str) -> None:
     from ninja_cli.hardware.ur5 import Controller
+
+    # Ctrl-C as in a terminal: a process inherits an ignored SIGINT from its parent, and a test
+    # that ran the control loop inside the pytest worker leaves SIGINT ignored there
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     target = Transform().scene_to_robot(np.array([0.5, 0.1, 0.0]))[0]
     with Controller(DeployConfig(), FakeFactory(log)) as controller:

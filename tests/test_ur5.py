@@ -6,7 +6,6 @@ once the processes are gone.
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import os
 import signal
@@ -293,15 +292,7 @@ def test_the_control_process_shuts_down_when_the_main_process_dies(tmp_path: Pat
 def test_ctrl_c_in_the_main_process_shuts_down(tmp_path: Path) -> None:
     log = tmp_path / "calls.jsonl"
     parent, _ = _helper(log)
-    # KeyboardInterrupt in move() → Controller.__exit__. Once under CI load one SIGINT went
-    # unanswered and the helper finished its 30 s move and exited 0 (likely cause: Python drops
-    # a KeyboardInterrupt raised inside a finalizer). So Ctrl-C is pressed again, as a user
-    # would, every 5 s for 25 s; a helper that ignores them all still ends its move with 0.
-    deadline = time.monotonic() + 25
-    while parent.poll() is None and time.monotonic() < deadline:
-        parent.send_signal(signal.SIGINT)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            parent.wait(5)
+    parent.send_signal(signal.SIGINT)  # KeyboardInterrupt in move() → Controller.__exit__
     assert parent.wait(60) != 0
     assert_shut_down(read_calls(log))
 
