@@ -56,17 +56,6 @@ def augment_preset(preset: Preset, adaptive: bool) -> AugmentConfig:
     return AugmentConfig(last_iterations=last, adaptive=adaptive)
 
 
-class _Calls:
-    """`progress.put(message)` → `on_step(*message)`, for a job run in this process."""
-
-    def __init__(self, on_step: Progress | None) -> None:
-        self.on_step = on_step
-
-    def put(self, message: tuple) -> None:
-        if self.on_step:
-            self.on_step(*message)
-
-
 POLICY_THREADS = 1  # each of the two policies trained side by side gets one core
 
 
@@ -224,9 +213,9 @@ def run(
         for name in ("non_adaptive", "rl", "adaptive")
     }
     side_by_side = demo_settings.workers >= 2 and device.type == "cpu"
+    report = (lambda message: on_step(*message)) if on_step else None
     if side_by_side:
         stage_progress("train-policy non_adaptive + rl", 4)
-        report = (lambda message: on_step(*message)) if on_step else None
         rows = {
             job["name"]: row
             for job, row in run_jobs(
@@ -240,9 +229,11 @@ def run(
     else:
         for i, name in enumerate(("non_adaptive", "rl")):
             stage_progress(f"train-policy {name}", 4 + i)
-            summary.stages.append(policy_job(**jobs[name], progress=_Calls(on_step)))
+            [(_, row)] = run_jobs(policy_job, [jobs[name]], on_progress=report)
+            summary.stages.append(row)
     stage_progress("train-policy adaptive", 6)  # last, on every core: it is `@latest`
-    summary.stages.append(policy_job(**jobs["adaptive"], progress=_Calls(on_step)))
+    [(_, row)] = run_jobs(policy_job, [jobs["adaptive"]], on_progress=report)
+    summary.stages.append(row)
     stage_progress("done", 7)
     summary.seconds = time.perf_counter() - t_all
     return summary

@@ -31,7 +31,7 @@ from ninja_cli.report.episode_plots import (
     table_value,
 )
 from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell, label
-from ninja_cli.store.store import Dataset, open_version_group
+from ninja_cli.store.store import Dataset, Store
 from ninja_cli.workers import spawn_pool
 
 HIGHER_IS_BETTER = frozenset({"completion", "cut_mass"})  # Table I's ↑ columns; the rest are ↓
@@ -260,18 +260,14 @@ def _draw_figures(ev: Evaluation, cores: CoreSet, paths: list[Path], workers: in
         yield from pool.imap_unordered(_draw_job, jobs)
 
 
-def _located(ds: Dataset) -> tuple[str, int, str]:
-    return ds.kind, ds.version, str(ds.path)
+def _located(ds: Dataset) -> tuple[str, str]:
+    return str(ds.path.parent.parent), ds.ref  # (store root, ref)
 
 
-def _reopened(kind: str, version: int, path: str) -> Dataset:
-    return Dataset(kind, version, Path(path), open_version_group(Path(path), kind, f"{kind}@v{version}"))
-
-
-def _draw_job(job: tuple[tuple[str, int, str], tuple[str, int, str], list[tuple[int, str]]]) -> int:
+def _draw_job(job: tuple[tuple[str, str], tuple[str, str], list[tuple[int, str]]]) -> int:
     """A worker's share of the figures; it opens the datasets itself from their locations."""
-    ev_at, cores_at, figures = job
-    ev, cores = Evaluation(_reopened(*ev_at)), CoreSet(_reopened(*cores_at))
+    (ev_root, ev_ref), (cores_root, cores_ref), figures = job
+    ev, cores = Evaluation(Store(ev_root).open(ev_ref)), CoreSet(Store(cores_root).open(cores_ref))
     for e, path in figures:
         plot_episode(ev, e, cores, Path(path))
     return len(figures)
