@@ -112,6 +112,14 @@ def train_estimator(
             " what the net is unsure of, so a path along it cuts into the core less. Default: the preset's."
         ),
     ] = None,
+    contacts: Annotated[
+        str | None,
+        typer.Option(
+            help="Where the samples' collision points come from: contour (spread over the part of"
+            " the contour a knife can touch) or rollout (half of the samples from where rolled-out"
+            " cuts, each following another core's front, met the core). Default: the preset's."
+        ),
+    ] = None,
     resume: ResumeOpt = True,
     tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
@@ -129,7 +137,7 @@ def train_estimator(
     with user_errors():
         settings = _checked(
             lambda: stage.with_overrides(
-                stage.preset_settings(preset), epochs, extra_cores, precision, shapes, core_weight
+                stage.preset_settings(preset), epochs, extra_cores, precision, shapes, core_weight, contacts
             )
         )
         with progress_bars() as on_step:

@@ -1,8 +1,9 @@
 """State estimation (paper §III-B): training data, metrics and inference around the U-Net.
 
 Training samples are synthesized in memory: a core, k ∈ [0, 9] points drawn without
-replacement from the part of its contour a knife can touch (`images.touchable_points`), their
-collision map as input and the core mask as target. Metrics are measured on the core region
+replacement from the part of its contour a knife can touch (`images.touchable_points`) or from
+where rolled-out cuts met it (`contact_rollouts`), their collision map as input and the core mask
+as target. Metrics are measured on the core region
 (not on free space): IoU at the paper's S_thr, and how far the estimated front of the core is
 from the true one, row by row over the block's height, in millimetres.
 """
@@ -15,13 +16,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from ninja_cli import images
+from ninja_cli import contact_rollouts, images
 from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.geometry.raster import covering_mask, pixel_centres
 from ninja_cli.nets.layers import folded_for_inference
 from ninja_cli.nets.precision import Precision, resolve
 from ninja_cli.nets.training import autocast, prepare
 
+ROLLOUT_STREAM = 7_919  # the rolled-out contacts' random stream, apart from the training's
 MAX_POINTS = 9  # k ∈ [0, 9] collision points per sample (the paper's range)
 POINTS_PER_CORE = 256  # touchable contour points kept per core to draw from
 METRIC_KS = (0, 3, 5, 9)
@@ -29,43 +31,79 @@ METRIC_KS = (0, 3, 5, 9)
 
 @dataclass
 class CorePool:
-    """Masks (n, R, R) and touchable contour points (n, P, 2) of the cores to learn from."""
+    """Masks (n, R, R), touchable contour points (n, P, 2) and, where rolled out, the contacts of
+    cutting paths (n, P, 2), the first `rollout_count` (n,) of each core's valid."""
 
     masks: torch.Tensor
     points: torch.Tensor
+    rollout: torch.Tensor | None = None
+    rollout_count: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.masks.shape[0]
 
 
-def build_pool(contours: list[np.ndarray], image: ImageConfig, scene: SceneConfig) -> CorePool:
-    """Targets are covering masks (`raster.covering_mask`): the pixel of every contact is core."""
-    return CorePool(
+def build_pool(
+    contours: list[np.ndarray], image: ImageConfig, scene: SceneConfig, rollout_seed: int | None = None
+) -> CorePool:
+    """Targets are covering masks (`raster.covering_mask`): the pixel of every contact is core.
+    With `rollout_seed` the pool also holds contacts of rolled-out cuts (`contact_rollouts`)."""
+    pool = CorePool(
         torch.as_tensor(np.stack([covering_mask(c, image) for c in contours]), dtype=torch.float32),
         torch.as_tensor(
             np.stack([images.touchable_points(c, scene, POINTS_PER_CORE) for c in contours]),
             dtype=torch.float32,
         ),
     )
+    if rollout_seed is None:
+        return pool
+    rng = np.random.default_rng([rollout_seed, ROLLOUT_STREAM])
+    found = contact_rollouts.rollout_contacts(contours, scene, rng)
+    points = np.zeros((len(contours), POINTS_PER_CORE, 2), np.float32)
+    count = np.zeros(len(contours), np.int64)
+    for i, contacts in enumerate(found):
+        if len(contacts) > POINTS_PER_CORE:
+            contacts = contacts[rng.choice(len(contacts), POINTS_PER_CORE, replace=False)]
+        points[i, : len(contacts)], count[i] = contacts, len(contacts)
+    pool.rollout, pool.rollout_count = torch.as_tensor(points), torch.as_tensor(count)
+    return pool
 
 
 def sample_points(
-    pool: CorePool, core: torch.Tensor, k: torch.Tensor, generator: torch.Generator
+    pool: CorePool,
+    core: torch.Tensor,
+    k: torch.Tensor,
+    generator: torch.Generator,
+    rollout: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, MAX_POINTS, 2) collision points of cores `core` (B,), the first k (B,) of them valid."""
-    pick = torch.rand(len(core), POINTS_PER_CORE, generator=generator).argsort(1)[:, :MAX_POINTS]
+    """(B, MAX_POINTS, 2) collision points of cores `core` (B,), the first k (B,) of them valid:
+    drawn from the touchable contour, or where `rollout` (B,) bool from the rolled-out contacts
+    (fewer than k when a core has fewer)."""
+    keys = torch.rand(len(core), POINTS_PER_CORE, generator=generator)
+    pick = keys.argsort(1)[:, :MAX_POINTS]
     points = pool.points[core[:, None], pick]
     valid = torch.arange(MAX_POINTS)[None] < k[:, None]
+    if rollout is None or pool.rollout is None or not rollout.any():
+        return points, valid
+    count = pool.rollout_count[core]
+    keys = torch.where(torch.arange(POINTS_PER_CORE)[None] < count[:, None], keys, 2.0)
+    pick = keys.argsort(1)[:, :MAX_POINTS]
+    from_rollout = pool.rollout[core[:, None], pick]
+    use = rollout & (count > 0)
+    points = torch.where(use[:, None, None], from_rollout, points)
+    valid = torch.where(use[:, None], valid & (torch.arange(MAX_POINTS)[None] < count[:, None]), valid)
     return points, valid
 
 
-def batch_maker(pool: CorePool, image: ImageConfig):
-    """`make_batch(generator, size)` → (collision maps (B, 1, R, R), core masks (B, 1, R, R))."""
+def batch_maker(pool: CorePool, image: ImageConfig, rollout_share: float = 0.0):
+    """`make_batch(generator, size)` → (collision maps (B, 1, R, R), core masks (B, 1, R, R));
+    a `rollout_share` of the samples take their points from the pool's rolled-out contacts."""
 
     def make_batch(generator: torch.Generator, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         core = torch.randint(len(pool), (size,), generator=generator)
         k = torch.randint(MAX_POINTS + 1, (size,), generator=generator)
-        points, valid = sample_points(pool, core, k, generator)
+        rollout = torch.rand(size, generator=generator) < rollout_share if rollout_share else None
+        points, valid = sample_points(pool, core, k, generator, rollout)
         return images.collision_maps(points, valid, image)[:, None], pool.masks[core][:, None]
 
     return make_batch
@@ -144,6 +182,7 @@ def evaluate(
     draws: int = 8,
     seed: int = 0,
     threshold: float = images.CORE_THRESHOLD,
+    rollout: bool = False,
 ) -> dict[str, dict[str, float]]:
     """{"iou": {k: …}, "front_error_mm": {k: …}, "under_cover_mm": {k: …}} over every core ×
     `draws` draws of k points. The under-cover is the mean positive front offset, the unsafe half
@@ -151,7 +190,8 @@ def evaluate(
     yield) for under-cover (collisions), as the broad family did (docs/benchmarks.md).
 
     With `prior` (a P(core) image) the estimate ignores the points: what one knows with no
-    collision at all, the bar an estimator must clear.
+    collision at all, the bar an estimator must clear. With `rollout` the points are the pool's
+    rolled-out contacts, where the closed loop's knives meet the cores.
     """
     generator = torch.Generator().manual_seed(seed)
     mm = 1000.0 * scene.meters_per_unit
@@ -161,7 +201,8 @@ def evaluate(
         ious, fronts, unders = [], [], []
         for _ in range(draws):
             core = torch.arange(len(pool))
-            points, valid = sample_points(pool, core, torch.full((len(pool),), k), generator)
+            from_rollout = torch.full((len(pool),), rollout)
+            points, valid = sample_points(pool, core, torch.full((len(pool),), k), generator, from_rollout)
             if prior is None:
                 p = estimator.probability(images.collision_maps(points, valid, estimator.image))
             else:

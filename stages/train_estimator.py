@@ -5,7 +5,9 @@ Trains on the train split, optionally complemented by `extra_cores` more cores d
 past its last index: new cores of the same distribution, never eval or OOD ones). With
 `shapes="broad"` three in four of them do and every fourth comes from `shapes.BROAD_FAMILY` (5- and 6-knot
 splines, free-floating blobs and 5-8-gons: no OOD generator), so the U-Net stops assuming every
-core is a 3-knot spline on the back wall. Eval and OOD cores are only measured. Checkpoints every
+core is a 3-knot spline on the back wall. With `contacts="rollout"` half of the samples take their
+points from where rolled-out cuts met the core (`contact_rollouts`) instead of the touchable
+contour. Eval and OOD cores are only measured, on both kinds of points. Checkpoints every
 epoch in the run area; rerunning resumes.
 """
 
@@ -43,6 +45,8 @@ Progress = Callable[..., None]
 
 
 SHAPE_FAMILIES = ("spline3", "broad")
+CONTACT_SOURCES = ("contour", "rollout")
+ROLLOUT_SHARE = 0.5  # with contacts="rollout", the share of samples whose points are rolled out
 
 
 @dataclass(frozen=True)
@@ -51,12 +55,15 @@ class EstimatorSettings:
     extra_cores: int = 0
     shapes: str = "spline3"  # the extra cores' family: SHAPE_FAMILIES
     core_weight: float = 1.0  # BCE weight of core pixels (`estimation.bce_loss`)
+    contacts: str = "contour"  # where samples' points come from: CONTACT_SOURCES
 
     def __post_init__(self) -> None:
         if not 0.1 <= self.core_weight <= 10.0:
             raise ValueError(f"core weight must be in [0.1, 10], got {self.core_weight}")
         if not 0 <= self.extra_cores <= 100_000:
             raise ValueError(f"extra cores must be in [0, 100000], got {self.extra_cores}")
+        if self.contacts not in CONTACT_SOURCES:
+            raise ValueError(f"contacts must be one of {', '.join(CONTACT_SOURCES)}, got {self.contacts!r}")
         if self.shapes not in SHAPE_FAMILIES:
             raise ValueError(f"shapes must be one of {', '.join(SHAPE_FAMILIES)}, got {self.shapes!r}")
 
@@ -70,17 +77,22 @@ def preset_settings(preset: Preset) -> EstimatorSettings:
             extra_cores=4,
             shapes="broad",
             core_weight=2.0,
+            contacts="rollout",
         )
     if preset is Preset.quick:
         # broad with core weight 2: OOD IoU@5 0.555 → 0.740, front error 16.5 → 6.7 mm, eval IoU@5
         # 0.933 → 0.934; in closed loop NN completes 0.34 / 0.50 (was 0.10 / 0.10), RL and
         # Non-adaptive more, RoboNinja all cores with fewer collisions but 0.01 less cut. Broad
-        # alone under-covered and Greedy collided (docs/benchmarks.md, session 8)
+        # alone under-covered and Greedy collided (docs/benchmarks.md, session 8). Rolled-out
+        # contacts: on them eval IoU@5 0.876 → 0.925 and under-cover halved (2.86 → 1.44 mm), so
+        # Greedy completes 0.94 / 0.84 → 1.00 / 0.94 (tip rule), Non-adaptive 0.38 → 0.48 in
+        # distribution, RoboNinja unchanged; OOD IoU@5 on contour points 0.740 → 0.721 (session 9)
         return EstimatorSettings(
             TrainConfig(epochs=14, steps_per_epoch=100, batch_size=32),
             extra_cores=1000,
             shapes="broad",
             core_weight=2.0,
+            contacts="rollout",
         )
     return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
 
@@ -145,28 +157,46 @@ def _extra_pool_cores(cores: CoreSet, n: int, shapes: str = "spline3") -> list[n
     return out
 
 
-def build_train_pool(cores: CoreSet, extra: int, shapes: str = "spline3") -> estimation.CorePool:
+def contact_params(contacts: str) -> dict:
+    """The points' source as params; absent for the contour, so versions made before there was a
+    choice still match."""
+    if contacts == "contour":
+        return {}
+    from ninja_cli import contact_rollouts as cr
+
+    rollout = {"share": ROLLOUT_SHARE, "paths": cr.PATHS_PER_CORE, "look_ahead_rows": cr.LOOK_AHEAD}
+    return {"contacts": {"source": contacts, **rollout, "wobble": cr.WOBBLE, "max_travel": cr.MAX_TRAVEL}}
+
+
+def build_train_pool(
+    cores: CoreSet, extra: int, shapes: str = "spline3", rollout_seed: int | None = None
+) -> estimation.CorePool:
     contours = [cores.contour(i) for i in cores.train_indices()]
     contours += _extra_pool_cores(cores, extra, shapes) if extra else []
-    return estimation.build_pool(contours, cores.image, cores.scene)
+    return estimation.build_pool(contours, cores.image, cores.scene, rollout_seed)
+
+
+METRICS_SEED = 0  # the measured splits' rolled-out contacts: one stream for every estimator
 
 
 def split_pool(cores: CoreSet, split: str) -> estimation.CorePool | None:
     idx = cores.indices(split)
     if not idx:
         return None
-    return estimation.build_pool([cores.contour(i) for i in idx], cores.image, cores.scene)
+    return estimation.build_pool([cores.contour(i) for i in idx], cores.image, cores.scene, METRICS_SEED)
 
 
 def measure(estimator: estimation.Estimator, cores: CoreSet, prior: torch.Tensor) -> dict:
-    """The --json metrics: eval and OOD at k ∈ {0, 3, 5, 9}, and the prior's on the same cores."""
-    metrics: dict = {"prior": {}}
+    """The --json metrics: eval and OOD at k ∈ {0, 3, 5, 9}, and the prior's on the same cores,
+    from touchable contour points; under "rollout" the same from rolled-out contacts."""
+    metrics: dict = {"prior": {}, "rollout": {}}
     for split in ("eval", "ood"):
         pool = split_pool(cores, split)
         if pool is None:
             continue
         metrics[split] = estimation.evaluate(estimator, pool, cores.scene)
         metrics["prior"][split] = estimation.evaluate(estimator, pool, cores.scene, prior=prior)
+        metrics["rollout"][split] = estimation.evaluate(estimator, pool, cores.scene, rollout=True)
     return metrics
 
 
@@ -193,6 +223,7 @@ def run(
         "extra_cores": settings.extra_cores,
         "shapes": shape_params(settings.shapes),
         "core_weight": settings.core_weight,
+        **contact_params(settings.contacts),
         "net": asdict(net_config),
         "targets": MASK_RULE,
     }
@@ -201,7 +232,10 @@ def run(
         return EstimatorSummary(existing.ref, 0.0, True, existing.attrs["metrics"])
     torch.manual_seed(settings.train.seed)
     net = UNet(net_config)
-    pool = build_train_pool(cores, settings.extra_cores, settings.shapes)
+    rollout = settings.contacts == "rollout"
+    pool = build_train_pool(
+        cores, settings.extra_cores, settings.shapes, settings.train.seed if rollout else None
+    )
     run_dir = RunDir(store, STAGE, {"cores": cores_ds.as_parent(), **params})
     checkpoint = run_dir.path / "checkpoint.pt"
     if not resume:
@@ -216,7 +250,7 @@ def run(
         history = fit(
             net,
             settings.train,
-            estimation.batch_maker(pool, image),
+            estimation.batch_maker(pool, image, ROLLOUT_SHARE if rollout else 0.0),
             functools.partial(estimation.bce_loss, core_weight=settings.core_weight),
             device=device,
             checkpoint=checkpoint,
@@ -252,6 +286,7 @@ def with_overrides(
     precision: Precision | None = None,
     shapes: str | None = None,
     core_weight: float | None = None,
+    contacts: str | None = None,
 ) -> EstimatorSettings:
     changes = {"epochs": epochs, "precision": precision.value if precision else None}
     train = dataclasses.replace(settings.train, **{k: v for k, v in changes.items() if v is not None})
@@ -261,4 +296,5 @@ def with_overrides(
         extra_cores=settings.extra_cores if extra_cores is None else extra_cores,
         shapes=settings.shapes if shapes is None else shapes,
         core_weight=settings.core_weight if core_weight is None else core_weight,
+        contacts=settings.contacts if contacts is None else contacts,
     )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -26,6 +27,18 @@ from ninja_cli.cli import app
 from ninja_cli.config import Preset, SceneConfig, cores_preset
 from ninja_cli.store import Store
 from stages import gen_cores
+
+
+@pytest.fixture(autouse=True)
+def signal_handlers_restored():
+    """A test leaves SIGINT and SIGTERM as it found them: one that left SIGINT ignored made a
+    later test's Ctrl-C helper, which inherits it, ignore Ctrl-C."""
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    changed = [sig.name for sig, handler in before.items() if signal.getsignal(sig) is not handler]
+    for sig, handler in before.items():
+        signal.signal(sig, handler)
+    assert not changed, f"the test left {', '.join(changed)} handled differently"
 
 
 @pytest.fixture(scope="session")

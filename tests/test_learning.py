@@ -322,6 +322,7 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     one_line_error(cli("train-estimator", "--epochs", "0", "--data-dir", d), "epochs")
     one_line_error(cli("train-estimator", "--shapes", "ellipse", "--data-dir", d), "spline3, broad")
     one_line_error(cli("train-estimator", "--core-weight", "0", "--data-dir", d), "core weight")
+    one_line_error(cli("train-estimator", "--contacts", "grid", "--data-dir", d), "contour, rollout")
     one_line_error(cli("augment-tolerance", "--tolerance-range", "-1", "--data-dir", d), "tolerance range")
     one_line_error(cli("data", "import", tmp_path, "--data-dir", other), "no config.json")
 
