@@ -31,14 +31,15 @@ from stages import gen_cores
 
 @pytest.fixture(autouse=True)
 def signal_handlers_restored():
-    """A test leaves SIGINT and SIGTERM as it found them: one that left SIGINT ignored made a
-    later test's Ctrl-C helper, which inherits it, ignore Ctrl-C."""
+    """A test leaves SIGINT as it found it: one that left it ignored made a later test's Ctrl-C
+    helper, which inherits it, ignore Ctrl-C. SIGTERM is put back too, unchecked: `ray.init`
+    installs a handler of its own that `ray.shutdown` leaves."""
     before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     yield
-    changed = [sig.name for sig, handler in before.items() if signal.getsignal(sig) is not handler]
+    left = signal.getsignal(signal.SIGINT)
     for sig, handler in before.items():
         signal.signal(sig, handler)
-    assert not changed, f"the test left {', '.join(changed)} handled differently"
+    assert left is before[signal.SIGINT], f"the test left SIGINT handled by {left!r}"
 
 
 @pytest.fixture(scope="session")
