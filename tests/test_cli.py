@@ -190,6 +190,14 @@ def test_multi_value_energy_weight_is_expanded() -> None:
     assert _expand_multi_value_options(["gen-cores", "--seed", "3"]) == ["gen-cores", "--seed", "3"]
 
 
+def test_the_app_itself_expands_multi_value_options(cli, tiny_store: Store) -> None:
+    """In-process (typer's CliRunner) as from the console script: the second value is read as an
+    energy weight, so the stage's own check names it; unexpanded, click would refuse it as an
+    extra argument."""
+    result = cli("optimize-demos", "--energy-weight", "0", "-1", "--data-dir", tiny_store.root)
+    one_line_error(result, "non-negative", "-1.0")
+
+
 def test_the_cli_imports_no_heavy_library_so_the_pi_can_run_sensor_serve() -> None:
     """The README installs the Pi with typer, rich and numpy only: the CLI must start without the rest."""
     import subprocess

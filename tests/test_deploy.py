@@ -78,7 +78,7 @@ def twin(tmp_path: Path):
 
 
 def _controller_factory(config, scene):
-    from ninja_cli.cli_deploy import _controller_factory as factory
+    from ninja_cli.cli.deploy import _controller_factory as factory
 
     return factory("sim", config, scene)
 

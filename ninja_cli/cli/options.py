@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated, TypeVar
 
 import typer
 
-from ninja_cli.config import Precision
+from ninja_cli.config import Precision, Preset
 from ninja_cli.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -45,5 +45,32 @@ def replace_checked(config: C, **changes: object) -> C:
     """`dataclasses.replace` of the options given (None = keep), range errors as user errors."""
     try:
         return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+PresetOpt = Annotated[Preset, typer.Option(help="tiny (tests), quick (laptop, minutes), paper (GPU scale).")]
+
+DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")]
+
+ResumeOpt = Annotated[
+    bool,
+    typer.Option(
+        "--resume/--no-resume", help="Continue an interrupted identical training from its checkpoint."
+    ),
+]
+
+EpochsOpt = Annotated[int | None, typer.Option(help="Training epochs. Default: the preset's.")]
+
+TensorboardOpt = Annotated[
+    Path | None,
+    typer.Option(help="Also write TensorBoard event files of the loss curves here (local only)."),
+]
+
+
+def checked(make):
+    """Build settings, turning their range checks into one-line user errors."""
+    try:
+        return make()
     except ValueError as e:
         raise ConfigError(str(e)) from None

@@ -10,9 +10,9 @@ import typer
 from rich.table import Table
 from rich.tree import Tree
 
-from ninja_cli.console import emit_json, fail, out, user_errors
+from ninja_cli.cli.console import emit_json, fail, out, user_errors
+from ninja_cli.cli.options import DataDir, JsonOut, open_store
 from ninja_cli.errors import CorruptDataError, NinjaError, StoreError
-from ninja_cli.options import DataDir, JsonOut, open_store
 
 app = typer.Typer(help="Inspect the versioned dataset store.", no_args_is_help=True)
 

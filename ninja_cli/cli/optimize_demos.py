@@ -8,11 +8,11 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
+from ninja_cli.cli.options import DataDir, JsonOut, open_store, replace_checked
 from ninja_cli.config import Preset
-from ninja_cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError
 from ninja_cli.executors import Executor
-from ninja_cli.options import DataDir, JsonOut, open_store, replace_checked
 
 
 def optimize_demos(

@@ -9,11 +9,11 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
+from ninja_cli.cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
 from ninja_cli.config import Precision, Preset
-from ninja_cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError
 from ninja_cli.executors import Executor
-from ninja_cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
 
 ABLATE_CHOICES = ("threshold", "tolerance-increment", "retract-steps")
 

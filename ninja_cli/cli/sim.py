@@ -10,10 +10,10 @@ import numpy as np
 import typer
 from rich.table import Table
 
+from ninja_cli.cli.console import emit_json, err, out, progress_bars, user_errors
+from ninja_cli.cli.options import DataDir, JsonOut, open_store
 from ninja_cli.config import Preset
-from ninja_cli.console import emit_json, err, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError, NinjaError, RefError
-from ninja_cli.options import DataDir, JsonOut, open_store
 
 app = typer.Typer(help="Run, check and time the differentiable MPM cutting simulator.", no_args_is_help=True)
 

@@ -11,10 +11,10 @@ import typer
 from rich import box
 from rich.table import Table
 
+from ninja_cli.cli.console import emit_json, err, out, user_errors
+from ninja_cli.cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
 from ninja_cli.config import Precision
-from ninja_cli.console import emit_json, err, out, user_errors
 from ninja_cli.errors import ConfigError, NinjaError
-from ninja_cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
 
 
 def _host_port(text: str) -> tuple[str, int]:

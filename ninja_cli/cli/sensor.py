@@ -23,7 +23,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from ninja_cli.console import emit_json, err, out, progress_bars, user_errors
+from ninja_cli.cli.console import emit_json, err, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError, NinjaError
 from ninja_cli.hardware.protocol import DEFAULT_PORT
 from ninja_cli.hardware.sensor import (

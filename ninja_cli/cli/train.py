@@ -1,0 +1,92 @@
+"""The `train` command: every stage from cores to deployable models."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
+from ninja_cli.cli.options import (
+    DataDir,
+    DeviceOpt,
+    JsonOut,
+    PrecisionOpt,
+    PresetOpt,
+    TensorboardOpt,
+    open_store,
+)
+from ninja_cli.config import Precision, Preset
+from ninja_cli.errors import ConfigError
+from ninja_cli.executors import Executor
+
+
+def train(
+    preset: PresetOpt = Preset.quick,
+    cores: Annotated[str, typer.Option(help="Cores to train on.")] = "cores@latest",
+    workers: Annotated[
+        int,
+        typer.Option(
+            help="Parallel optimize-demos workers (processes or Ray tasks). With 2 or more, the"
+            " non-adaptive and RL policies also train side by side, one core each."
+        ),
+    ] = 1,
+    executor: Annotated[
+        Executor, typer.Option(help="Where optimize-demos runs: local processes or Ray.")
+    ] = Executor.local,
+    ray_address: Annotated[
+        str | None, typer.Option(help="'auto' or host:port of a running Ray cluster.")
+    ] = None,
+    estimator: Annotated[
+        str | None,
+        typer.Option(help="Use this estimator instead of training one (same image size as the cores)."),
+    ] = None,
+    tensorboard: TensorboardOpt = None,
+    device: DeviceOpt = "auto",
+    precision: PrecisionOpt = Precision.auto,
+    data_dir: DataDir = None,
+    json_out: JsonOut = False,
+) -> None:
+    """Run every stage from cores to deployable models, skipping stages already done.
+
+    optimize-demos → augment-tolerance (non-adaptive + adaptive) → train-estimator → train-policy
+    (non-adaptive, the RL baseline, adaptive). A second identical call does no work.
+
+    Example: roboninja gen-cores --preset quick && roboninja train --preset quick --workers 2
+    """
+    from ninja_cli.nets.training import resolve_device
+    from stages import optimize_demos
+    from stages import train as stage
+
+    with user_errors():
+        if workers < 1:
+            raise ConfigError("--workers must be at least 1")
+        _, _, batch = optimize_demos.optimize_preset(preset)
+        settings = optimize_demos.RunSettings(executor, workers, ray_address, 0, batch)
+        with progress_bars() as on_step:
+            summary = stage.run(
+                open_store(data_dir),
+                cores,
+                preset,
+                settings,
+                device=resolve_device(device),
+                precision=precision,
+                estimator_ref=estimator,
+                tensorboard=tensorboard,
+                on_step=on_step,
+            )
+    if json_out:
+        emit_json(summary)
+        return
+    table = Table("stage", "version", "", "time", "headline")
+    for row in summary.stages:
+        if row.value is None:
+            headline = f"{row.metric}: no such split"
+        elif row.metric == "tuples":
+            headline = f"{int(row.value)} tuples"
+        else:
+            headline = f"{row.metric} {row.value:.3f}"
+        table.add_row(row.stage, row.ref, "reused" if row.reused else "new", f"{row.seconds:.0f} s", headline)
+    out.print(table)
+    out.print(f"{summary.cores} → deployable models in {summary.seconds:.0f} s")
