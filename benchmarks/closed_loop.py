@@ -20,18 +20,18 @@ import time
 import numpy as np
 import torch
 
-from ninja_cli.closed_loop import LoopConfig, estimator_fn, run_episodes
 from ninja_cli.config import Preset
-from ninja_cli.control import kinematic
-from ninja_cli.envs.geometric import GeometricEnv
-from ninja_cli.envs.mpm import MpmEnv
-from ninja_cli.estimation import Estimator
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.methods.learned import PolicyMethod
-from ninja_cli.models import image_of, load_network
-from ninja_cli.policy_learning import CuttingPolicy, distance_images
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import image_of, load_network
+from ninja_cli.evaluation import kinematic
+from ninja_cli.evaluation.closed_loop import LoopConfig, estimator_fn, run_episodes
+from ninja_cli.evaluation.envs.geometric import GeometricEnv
+from ninja_cli.evaluation.envs.mpm import MpmEnv
+from ninja_cli.evaluation.factory import latest_policy
+from ninja_cli.evaluation.methods.learned import PolicyMethod
+from ninja_cli.learning.estimation import Estimator
+from ninja_cli.learning.policy_learning import CuttingPolicy, distance_images
 from ninja_cli.store import Store
-from stages.evaluate import latest_policy
 
 
 def main() -> None:

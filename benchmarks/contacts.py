@@ -15,7 +15,7 @@ import json
 
 import numpy as np
 
-from ninja_cli.episode_metrics import contact_registration
+from ninja_cli.evaluation.episode_metrics import contact_registration
 from ninja_cli.report.episode_plots import Evaluation
 from ninja_cli.store import Store
 

@@ -47,7 +47,7 @@ def run_setting(dx: float, s: float, scene: SceneConfig, contour: np.ndarray) ->
     _, straight_actions = straight(scene)
     start, init_actions = initial_design(scene)
     n = len(init_actions)
-    straight_start = np.array([*scene.knife_start, 0.0])
+    straight_start = kinematics.start_pose(scene)
     straight_poses = np.asarray(kinematics.poses_from_actions(straight_start, straight_actions))
     init_poses = np.asarray(kinematics.poses_from_actions(start, init_actions))
     # both paths padded to the same horizon: the straight one rests on the board

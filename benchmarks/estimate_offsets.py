@@ -17,7 +17,7 @@ import json
 
 import numpy as np
 
-from ninja_cli.estimation import front_offsets
+from ninja_cli.learning.estimation import front_offsets
 from ninja_cli.report.episode_plots import Evaluation
 from ninja_cli.report.plots import parent_cores
 from ninja_cli.store import Store

@@ -15,10 +15,10 @@ import time
 
 import torch
 
-from ninja_cli.estimation import Estimator
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.models import image_of, load_network
-from ninja_cli.nets.precision import cpu_info
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import image_of, load_network
+from ninja_cli.learning.estimation import Estimator
+from ninja_cli.learning.nets.precision import cpu_info
 from ninja_cli.store import Store
 from stages.train_estimator import measure
 

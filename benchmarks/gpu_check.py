@@ -35,12 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ninja_cli import kinematics
+from ninja_cli import kinematics, presets
 from ninja_cli.config import Preset, SceneConfig
 from ninja_cli.geometry.polygon import validate_core
 from ninja_cli.geometry.shapes import make_shape
 from ninja_cli.sim import bench
-from ninja_cli.sim.config import sim_preset
 from ninja_cli.sim.simulator import CuttingSim
 from ninja_cli.sim.trajectories import initial_design, straight
 
@@ -55,7 +54,7 @@ def _poses(scene: SceneConfig, n_actions: int) -> np.ndarray:
 
 
 def _simulate(arch: str, contour: np.ndarray, scene: SceneConfig) -> dict[str, np.ndarray]:
-    cfg = dataclasses.replace(sim_preset(Preset.quick), arch=arch, batch=2, max_actions=40)
+    cfg = dataclasses.replace(presets.simulator(Preset.quick), arch=arch, batch=2, max_actions=40)
     sim = CuttingSim(cfg)
     sim.load([None, contour])
     out = sim.rollout(_poses(scene, 40))

@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ninja_cli import images
+from ninja_cli import images, presets
 from ninja_cli.config import ImageConfig, Precision, SceneConfig
-from ninja_cli.estimation import Estimator
-from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
-from ninja_cli.nets.precision import cpu_info, resolve
-from ninja_cli.nets.unet import UNet, UNetConfig
-from ninja_cli.policy_learning import CuttingPolicy
+from ninja_cli.learning.estimation import Estimator
+from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.learning.nets.precision import cpu_info, resolve
+from ninja_cli.learning.nets.unet import UNet, UNetConfig
+from ninja_cli.learning.policy_learning import CuttingPolicy
 
 
 def control_step_ms(resolution: int, precision: Precision, repeats: int = 50) -> float:
@@ -69,21 +69,17 @@ def numerics(data_dir: str, steps: int = 300) -> None:
     the time per step, for both networks (the check machine-notes.md asks for)."""
     import dataclasses
 
-    from ninja_cli import estimation, policy_learning
-    from ninja_cli.geometry.coreset import CoreSet
-    from ninja_cli.nets.training import TrainConfig, fit
+    from ninja_cli.datasets.coreset import CoreSet
+    from ninja_cli.learning import estimation, policy_learning
+    from ninja_cli.learning.nets.training import TrainConfig, fit
     from ninja_cli.store import Store
     from stages import train_estimator
 
     store = Store(data_dir)
     cores = CoreSet(store.open("cores@latest"))
     pool = train_estimator.build_train_pool(cores, 200)
-    data_ref = next(
-        f"policy-data@v{v}"
-        for v in reversed(store.versions("policy-data"))
-        if store.open(f"policy-data@v{v}").attrs["kind"] == "adaptive"
-    )
-    data = policy_learning.PolicyData.load(store.open(data_ref).group, cores)
+    data_ds = store.newest("policy-data", kind="adaptive")
+    data = policy_learning.PolicyData.load(data_ds.group, cores)
     rows, _ = data.split(0.1)
     cases = {
         "estimator": (
@@ -119,23 +115,18 @@ def numerics(data_dir: str, steps: int = 300) -> None:
 def state_ablation(data_dir: str) -> None:
     """The quick adaptive policy as shipped (images only) against the same with the pose and τ
     also given as numbers (`PolicyNetConfig.state_inputs = 4`): same data, seed and steps."""
-    from ninja_cli import policy_learning
     from ninja_cli.config import Preset
-    from ninja_cli.geometry.coreset import CoreSet
-    from ninja_cli.nets.training import fit
+    from ninja_cli.datasets.coreset import CoreSet
+    from ninja_cli.learning import policy_learning
+    from ninja_cli.learning.nets.training import fit
     from ninja_cli.store import Store
-    from stages import train_policy
 
     store = Store(data_dir)
-    data_ds = next(
-        store.open(f"policy-data@v{v}")
-        for v in reversed(store.versions("policy-data"))
-        if store.open(f"policy-data@v{v}").attrs["kind"] == "adaptive"
-    )
+    data_ds = store.newest("policy-data", kind="adaptive")
     cores = CoreSet(store.open(f"cores@v{data_ds.attrs['parents'][1]['version']}"))
     data = policy_learning.PolicyData.load(data_ds.group, cores)
     rows, _ = data.split(0.1)
-    config = train_policy.preset_settings(Preset.quick).train
+    config = presets.policy(Preset.quick).train
     for state_inputs in (0, 4):
         torch.manual_seed(config.seed)
         net = PolicyNet(PolicyNetConfig(resolution=cores.image.resolution, state_inputs=state_inputs))

@@ -17,13 +17,13 @@ import json
 
 import numpy as np
 
-from ninja_cli.closed_loop import estimator_fn, run_episodes
-from ninja_cli.demos import DemoSet
-from ninja_cli.envs.geometric import GeometricEnv
-from ninja_cli.estimation import Estimator
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.methods.nn import NNMethod, database_arrays
-from ninja_cli.models import load_network
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.demos import DemoSet
+from ninja_cli.datasets.models import load_network
+from ninja_cli.evaluation.closed_loop import estimator_fn, run_episodes
+from ninja_cli.evaluation.envs.geometric import GeometricEnv
+from ninja_cli.evaluation.methods.nn import NNMethod, database_arrays
+from ninja_cli.learning.estimation import Estimator
 from ninja_cli.store import Store
 
 

@@ -19,9 +19,9 @@ import time
 
 import torch
 
-from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
-from ninja_cli.nets.precision import cpu_info, measure_bf16_speedup, resolve
-from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.learning.nets.precision import cpu_info, measure_bf16_speedup, resolve
+from ninja_cli.learning.nets.unet import UNet, UNetConfig
 
 
 def timed(step, repeats: int) -> float:

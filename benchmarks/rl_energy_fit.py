@@ -1,4 +1,4 @@
-"""Refit the RL baseline's energy stand-in (`ninja_cli.rl.energy`) to a demos version's MPM energies.
+"""Refit the RL baseline's energy stand-in (`ninja_cli.learning.rl.energy`) to a demos version's MPM energies.
 
     python benchmarks/rl_energy_fit.py [--data-dir D] [--demos demos@latest]
 
@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ninja_cli.demos import DemoSet
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.rl.energy import EnergyModel, features, move_terms
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.demos import DemoSet
+from ninja_cli.learning.rl.energy import EnergyModel, features, move_terms
 from ninja_cli.store import Store
 from ninja_cli.store.refs import Ref
 

@@ -19,7 +19,7 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.sac.policies import SACPolicy
 
-from ninja_cli.rl.networks import SACNetConfig, action_space, observation_space, policy_kwargs
+from ninja_cli.learning.rl.networks import SACNetConfig, action_space, observation_space, policy_kwargs
 
 
 class RandomImages(gym.Env):

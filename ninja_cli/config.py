@@ -20,7 +20,7 @@ class Preset(str, Enum):
 
 
 class Precision(str, Enum):
-    """The networks' float format; `auto` resolves per machine (`ninja_cli.nets.precision`)."""
+    """The networks' float format; `auto` resolves per machine (`ninja_cli.learning.nets.precision`)."""
 
     auto = "auto"
     fp32 = "fp32"
@@ -108,19 +108,13 @@ class CoresConfig:
             raise ValueError(f"contour_samples must be in [16, 20000], got {self.contour_samples!r}")
 
 
-def cores_preset(preset: Preset) -> CoresConfig:
-    """Core counts and image size per preset (paper: 300 train / 50 eval / 50 OOD, 256²)."""
-    if preset is Preset.tiny:
-        return CoresConfig(
-            n_train=4, n_eval=2, n_ood=5, contour_samples=200, image=ImageConfig(resolution=32)
-        )
-    if preset is Preset.quick:
-        return CoresConfig(
-            n_train=24, n_eval=50, n_ood=50, contour_samples=500, image=ImageConfig(resolution=64)
-        )
-    return CoresConfig(
-        n_train=300, n_eval=50, n_ood=50, contour_samples=1000, image=ImageConfig(resolution=256)
-    )
+CORE_THRESHOLD = 0.3  # S_thr: a pixel is free when P(free) > S_thr, i.e. core when P(core) ≥ 1 − S_thr
+
+
+def check_core_threshold(value: float) -> None:
+    """S_thr's range, for every config that holds one."""
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"threshold must be in (0, 1), got {value!r}")
 
 
 def to_params(config: Any) -> dict[str, Any]:

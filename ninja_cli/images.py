@@ -28,13 +28,12 @@ import shapely
 import torch
 from scipy import ndimage
 
-from ninja_cli.config import ImageConfig, SceneConfig
+from ninja_cli.config import CORE_THRESHOLD, ImageConfig, SceneConfig
 from ninja_cli.geometry.raster import pixel_centres, world_to_pixel
 from ninja_cli.kinematics import BLADE_HEIGHT
 
 DISTANCE_CLIP = 0.5  # image widths; the block is ~0.8 image widths wide
 TOLERANCE_RANGE = 0.02  # scene units: the largest tolerance the policy is trained for (original §7.1)
-CORE_THRESHOLD = 0.3  # S_thr: a pixel is free when P(free) > S_thr, i.e. core when P(core) ≥ 1 − S_thr
 
 __all__ = [
     "CORE_THRESHOLD",

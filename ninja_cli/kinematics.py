@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ninja_cli.config import SceneConfig
+
 STEP_LENGTH = 0.004  # scene units per action (= 2 mm at 0.5 m per unit)
 BLADE_HEIGHT = 0.042  # tip to spine
 
@@ -53,6 +55,26 @@ def advance(
         start.x + step_length * float(np.sin(travel_rad)),
         start.y - step_length * float(np.cos(travel_rad)),
         blade_rad,
+    )
+
+
+def start_pose(scene: SceneConfig) -> np.ndarray:
+    """(3,) the pose every cut starts from: the scene's knife start, blade vertical."""
+    return np.array([*scene.knife_start, 0.0])
+
+
+def step(poses: Any, actions: Any, step_length: float = STEP_LENGTH) -> Any:
+    """Poses (B, 3) after one action (θ_k, θ_v) each from poses (B, 3): the tip travels exactly
+    `step_length`, the blade turns to θ_k."""
+    xp = _ops(poses)
+    travel = actions[:, 1]
+    return xp.stack(
+        [
+            poses[:, 0] + step_length * xp.sin(travel),
+            poses[:, 1] - step_length * xp.cos(travel),
+            actions[:, 0],
+        ],
+        1,
     )
 
 

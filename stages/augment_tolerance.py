@@ -11,10 +11,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ninja_cli.augment import AugmentConfig, Tuples, augment_demo
-from ninja_cli.demos import DemoSet
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.errors import NinjaError
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.learning.augment import AugmentConfig, Tuples, augment_demo
 from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.refs import Ref
 from ninja_cli.store.store import find_matching

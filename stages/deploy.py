@@ -21,16 +21,18 @@ from typing import Any
 import numpy as np
 import torch
 
-from ninja_cli.closed_loop import OUTCOMES, ClosedLoop, Episode, LoopConfig, estimator_fn
+from ninja_cli import kinematics
 from ninja_cli.config import SceneConfig, to_params
-from ninja_cli.episode_metrics import METRIC_NAMES, episode_metrics
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.episodes import write_episodes
+from ninja_cli.datasets.models import image_of, network_from_payload, network_payload
 from ninja_cli.errors import ConfigError, NinjaError
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.evaluation.closed_loop import OUTCOMES, ClosedLoop, Episode, LoopConfig, estimator_fn
+from ninja_cli.evaluation.episode_metrics import METRIC_NAMES, episode_metrics
+from ninja_cli.evaluation.factory import build_method, method_payload, resolve_models
 from ninja_cli.hardware.calibration import DeployConfig, Transform, Workspace
-from ninja_cli.models import image_of, network_from_payload, network_payload
-from ninja_cli.nets.precision import Precision, resolve
+from ninja_cli.learning.nets.precision import Precision, resolve
 from ninja_cli.store import Store, writer
-from stages.evaluate import build_method, method_payload, resolve_models, write_episodes
 
 ROBOTS = ("sim", "ur5")
 WORLDS = ("geometric", "mpm")
@@ -115,11 +117,11 @@ def plan(
 ) -> list[Plan]:
     """The cut the policy makes in the geometric env (against `contour`, or no core), through the
     calibration transform for each angle, checked against the workspace box; connects to nothing."""
-    from ninja_cli.envs.geometric import GeometricEnv
+    from ninja_cli.evaluation.envs.geometric import GeometricEnv
 
     check_floor(config, scene)
     episode = ClosedLoop(method, GeometricEnv(scene), estimate, [contour], scene, loop).run()[0]
-    start = np.array([*scene.knife_start, 0.0])
+    start = kinematics.start_pose(scene)
     workspace = Workspace(config.workspace)
     plans = []
     for angle in angles:
@@ -147,9 +149,11 @@ def retreat_offset(config: DeployConfig, angle: float) -> np.ndarray:
     return np.array([c * x - s * y, s * x + c * y, z])
 
 
-def _contours(
+def select_contours(
     store: Store, cores_ref: str | None, indices: list[int] | None, split: str | None
 ) -> tuple[CoreSet | None, list[int], list[np.ndarray | None]]:
+    """(the cores, the indices chosen, their contours): a split's cores, the `indices` asked for, or
+    core 0; without cores one unknown core (index -1, no contour), as a real board holds."""
     if cores_ref is None:
         return None, [-1], [None]
     cores = CoreSet(store.open(cores_ref, expect_kind="cores"))
@@ -175,7 +179,7 @@ def load_policy(
     precision: Precision = Precision.fp32,
 ):
     """The method and the batched estimator, as `evaluate` builds them (`precision` resolved)."""
-    from ninja_cli.estimation import Estimator
+    from ninja_cli.learning.estimation import Estimator
 
     if method not in DEPLOY_METHODS:
         raise NinjaError(
@@ -216,7 +220,7 @@ def run(
 
     `controller_factory()` returns an unstarted controller (`ninja_cli.hardware.ur5.Controller`
     over the UR5 or the twin); it is started here and always closed here."""
-    from ninja_cli.envs.robot import RobotEnv, RobotStop
+    from ninja_cli.evaluation.envs.robot import RobotEnv, RobotStop
 
     t0 = time.perf_counter()
     if robot not in ROBOTS:
@@ -225,7 +229,7 @@ def run(
         raise NinjaError(f"unknown world {world!r}; choose from {', '.join(WORLDS)}")
     loop = loop or LoopConfig()
     angles = angles or list(config.cut.angles_deg)
-    cores, chosen, contours = _contours(store, cores_ref, indices, split)
+    cores, chosen, contours = select_contours(store, cores_ref, indices, split)
     scene = cores.scene if cores is not None else SceneConfig()
     check_floor(config, scene)
     used = resolve(precision, "cpu")
@@ -235,7 +239,7 @@ def run(
     world_env = None
     if robot == "sim" and world == "mpm":
         from ninja_cli.config import Preset
-        from ninja_cli.envs.mpm import MpmEnv
+        from ninja_cli.evaluation.envs.mpm import MpmEnv
 
         world_env = MpmEnv.from_preset(scene, Preset.quick, 1)
     controller = controller_factory()
@@ -317,12 +321,12 @@ def _cut(
     env: Any,
     controller: Any,
 ) -> Cut:
-    from ninja_cli.episode_metrics import forward_path
+    from ninja_cli.evaluation.episode_metrics import forward_path
 
     physical = None
     if env.world is not None and episode.stop:
         path = forward_path(
-            np.array([*scene.knife_start, 0.0]), episode.poses[: episode.stop], episode.move[: episode.stop]
+            kinematics.start_pose(scene), episode.poses[: episode.stop], episode.move[: episode.stop]
         )
         physical = env.physical_cut([path])
     metrics = episode_metrics(

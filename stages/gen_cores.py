@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ninja_cli.config import CoresConfig, SceneConfig, to_params
+from ninja_cli.datasets.coreset import CoreSet, write_cores
 from ninja_cli.errors import NinjaError
-from ninja_cli.geometry.coreset import CoreSet, write_cores
 from ninja_cli.geometry.generate import generate_cores
 from ninja_cli.geometry.mesh import export_stl
 from ninja_cli.store import Store, writer

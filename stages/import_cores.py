@@ -7,8 +7,9 @@ from dataclasses import asdict
 from pathlib import Path
 
 from ninja_cli.config import ImageConfig, SceneConfig, to_params
+from ninja_cli.datasets.coreset import CoreSet, write_cores
 from ninja_cli.errors import InputFileError, NinjaError
-from ninja_cli.geometry.coreset import Core, CoreSet, write_cores
+from ninja_cli.geometry.core import Core
 from ninja_cli.geometry.io import Placement, Units, load_core_file
 from ninja_cli.store import Store, writer
 from stages.gen_cores import CoresSummary, summarize

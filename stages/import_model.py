@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ninja_cli.models import read_export, write_weights
+from ninja_cli.datasets.models import read_export, write_weights
 from ninja_cli.store import Dataset, Store, writer
 
 

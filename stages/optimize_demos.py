@@ -17,36 +17,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ninja_cli.config import Preset, SceneConfig, to_params
-from ninja_cli.demos import DemoSet, result_from_part, result_to_part, write_demos
+from ninja_cli.compute.executors import Executor, run_jobs
+from ninja_cli.config import SceneConfig, to_params
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.demos import DemoSet, result_from_part, result_to_part, write_demos
 from ninja_cli.errors import NinjaError
-from ninja_cli.executors import Executor, run_jobs
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.sim.config import SimConfig, sim_preset
+from ninja_cli.sim.config import SimConfig
 from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.attrs import json_safe
-from ninja_cli.store.refs import Ref
 from ninja_cli.store.runs import RunDir
 from ninja_cli.trajopt import TrajOptConfig, run_job
 
 Progress = Callable[..., None]  # (label, done, total, info="")
-
-
-def optimize_preset(preset: Preset) -> tuple[TrajOptConfig, SimConfig, int]:
-    """(optimizer, simulator, demos per batch). quick optimizes on the tiny grid: the energy
-    term steers the path, and its gradient there costs a fraction of the quick grid's."""
-    if preset is Preset.tiny:
-        return TrajOptConfig(iters=3), dataclasses.replace(sim_preset(Preset.tiny), max_actions=60), 4
-    if preset is Preset.quick:
-        return TrajOptConfig(iters=60), dataclasses.replace(sim_preset(Preset.tiny), max_actions=60), 6
-    return TrajOptConfig(iters=300), dataclasses.replace(sim_preset(Preset.paper), max_actions=60), 8
-
-
-def evaluation_preset(preset: Preset) -> SimConfig | None:
-    """Where the final path's energy and physical cut are measured, if not on the optimization
-    grid: quick optimizes on the tiny grid, whose energies are ~40% high (docs/benchmarks.md),
-    so its demos are re-measured once on the quick grid."""
-    return dataclasses.replace(sim_preset(Preset.quick), max_actions=60) if preset is Preset.quick else None
 
 
 @dataclass(frozen=True)
@@ -223,12 +205,9 @@ def find_existing(
             )
         )
     )
-    for version in reversed(store.versions("demos")):
-        ds = store.open(Ref("demos", version=version))
-        attrs = ds.attrs
-        if attrs["parents"] == [cores.as_parent()] and _identity(attrs["params"]) == want:
-            return ds
-    return None
+    return store.newest(
+        "demos", lambda ds: _identity(ds.attrs["params"]) == want, parents=[cores.as_parent()]
+    )
 
 
 def run(

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import torch
 
-from ninja_cli.augment import AugmentConfig
+from ninja_cli import presets
+from ninja_cli.compute.executors import run_jobs
 from ninja_cli.config import Precision, Preset
-from ninja_cli.demos import DemoSet
-from ninja_cli.executors import run_jobs
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.models import check_same_resolution, image_of
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.demos import DemoSet
+from ninja_cli.datasets.models import check_same_resolution, image_of
 from stages import augment_tolerance, optimize_demos, train_estimator, train_policy, train_rl
 
 Progress = Callable[..., None]
@@ -47,13 +47,6 @@ class TrainSummary:
     cores: str
     stages: list[StageRow] = field(default_factory=list)
     seconds: float = 0.0
-
-
-def augment_preset(preset: Preset, adaptive: bool) -> AugmentConfig:
-    """quick's demos run 60 optimizer iterations, so the original's "last 50" would reach back to
-    iteration 10, far from converged; quick samples the last 10, paper the original's 50."""
-    last = {Preset.tiny: 3, Preset.quick: 10, Preset.paper: 50}[preset]
-    return AugmentConfig(last_iterations=last, adaptive=adaptive)
 
 
 POLICY_THREADS = 1  # each of the two policies trained side by side gets one core
@@ -89,7 +82,7 @@ def policy_job(
             store,
             cores_ref,
             estimator_ref,
-            train_rl.preset_settings(preset),
+            presets.rl(preset),
             device=torch.device(device),
             precision=precision,
             on_step=on_step,
@@ -100,7 +93,7 @@ def policy_job(
     pol = train_policy.run(
         store,
         data_ref,
-        train_policy.with_overrides(train_policy.preset_settings(preset), None, precision),
+        train_policy.with_overrides(presets.policy(preset), None, precision),
         device=torch.device(device),
         tensorboard=tensorboard,
         on_step=on_step,
@@ -139,8 +132,8 @@ def run(
             on_step("roboninja train", done, total, name)
 
     stage_progress("optimize-demos", 0)
-    traj, sim, _ = optimize_demos.optimize_preset(preset)
-    eval_sim = optimize_demos.evaluation_preset(preset)
+    optimize = presets.optimize(preset)
+    traj, sim, eval_sim = optimize.traj, optimize.sim, optimize.evaluation
     t0 = time.perf_counter()
     demos = optimize_demos.find_existing(store, cores_ds, traj, sim, eval_sim)
     reused = demos is not None
@@ -162,7 +155,7 @@ def run(
     for i, adaptive in enumerate((False, True)):  # adaptive last: it is `@latest`
         name = "adaptive" if adaptive else "non_adaptive"
         stage_progress(f"augment-tolerance {name}", 1 + i)
-        result = augment_tolerance.run(store, demos.ref, cores_ds.ref, augment_preset(preset, adaptive))
+        result = augment_tolerance.run(store, demos.ref, cores_ds.ref, presets.augment(preset, adaptive))
         data_refs[name] = result.ref
         summary.stages.append(
             StageRow(
@@ -181,7 +174,7 @@ def run(
         est = train_estimator.run(
             store,
             cores_ds.ref,
-            train_estimator.with_overrides(train_estimator.preset_settings(preset), None, None, precision),
+            train_estimator.with_overrides(presets.estimator(preset), None, None, precision),
             device=device,
             tensorboard=tensorboard,
             on_step=on_step,

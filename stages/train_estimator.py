@@ -23,19 +23,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ninja_cli import estimation
-from ninja_cli.config import CoresConfig, ImageConfig, Preset
+from ninja_cli.config import CoresConfig, ImageConfig
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import write_weights
 from ninja_cli.errors import NinjaError
-from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.geometry.polygon import CoreGeometryError, validate_core
 from ninja_cli.geometry.raster import MASK_RULE
 from ninja_cli.geometry.shapes import BROAD_FAMILY, IN_DISTRIBUTION, make_shape
-from ninja_cli.models import write_weights
-from ninja_cli.nets.precision import Precision, described
-from ninja_cli.nets.tensorboard import epoch_log
-from ninja_cli.nets.training import TrainConfig, fit, resolved
-from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.learning import estimation
+from ninja_cli.learning.nets.precision import Precision, described
+from ninja_cli.learning.nets.tensorboard import epoch_log
+from ninja_cli.learning.nets.training import fit, resolved
+from ninja_cli.learning.nets.unet import UNet, UNetConfig
+from ninja_cli.learning.settings import EstimatorSettings
 from ninja_cli.store import Store, writer
 from ninja_cli.store.runs import RunDir
 from ninja_cli.store.store import find_matching
@@ -44,57 +45,7 @@ STAGE = "train-estimator"
 Progress = Callable[..., None]
 
 
-SHAPE_FAMILIES = ("spline3", "broad")
-CONTACT_SOURCES = ("contour", "rollout")
 ROLLOUT_SHARE = 0.5  # with contacts="rollout", the share of samples whose points are rolled out
-
-
-@dataclass(frozen=True)
-class EstimatorSettings:
-    train: TrainConfig
-    extra_cores: int = 0
-    shapes: str = "spline3"  # the extra cores' family: SHAPE_FAMILIES
-    core_weight: float = 1.0  # BCE weight of core pixels (`estimation.bce_loss`)
-    contacts: str = "contour"  # where samples' points come from: CONTACT_SOURCES
-
-    def __post_init__(self) -> None:
-        if not 0.1 <= self.core_weight <= 10.0:
-            raise ValueError(f"core weight must be in [0.1, 10], got {self.core_weight}")
-        if not 0 <= self.extra_cores <= 100_000:
-            raise ValueError(f"extra cores must be in [0, 100000], got {self.extra_cores}")
-        if self.contacts not in CONTACT_SOURCES:
-            raise ValueError(f"contacts must be one of {', '.join(CONTACT_SOURCES)}, got {self.contacts!r}")
-        if self.shapes not in SHAPE_FAMILIES:
-            raise ValueError(f"shapes must be one of {', '.join(SHAPE_FAMILIES)}, got {self.shapes!r}")
-
-
-def preset_settings(preset: Preset) -> EstimatorSettings:
-    """Epochs × steps × batch per preset; quick: ~10 minutes on 2 AVX2-only cores in float32, ~3
-    where bf16 units pay."""
-    if preset is Preset.tiny:
-        return EstimatorSettings(
-            TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8),
-            extra_cores=4,
-            shapes="broad",
-            core_weight=2.0,
-            contacts="rollout",
-        )
-    if preset is Preset.quick:
-        # broad with core weight 2: OOD IoU@5 0.555 → 0.740, front error 16.5 → 6.7 mm, eval IoU@5
-        # 0.933 → 0.934; in closed loop NN completes 0.34 / 0.50 (was 0.10 / 0.10), RL and
-        # Non-adaptive more, RoboNinja all cores with fewer collisions but 0.01 less cut. Broad
-        # alone under-covered and Greedy collided (docs/benchmarks.md, session 8). Rolled-out
-        # contacts: on them eval IoU@5 0.876 → 0.925 and under-cover halved (2.86 → 1.44 mm), so
-        # Greedy completes 0.94 / 0.84 → 1.00 / 0.94 (tip rule), Non-adaptive 0.38 → 0.48 in
-        # distribution, RoboNinja unchanged; OOD IoU@5 on contour points 0.740 → 0.721 (session 9)
-        return EstimatorSettings(
-            TrainConfig(epochs=14, steps_per_epoch=100, batch_size=32),
-            extra_cores=1000,
-            shapes="broad",
-            core_weight=2.0,
-            contacts="rollout",
-        )
-    return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
 
 
 @dataclass(frozen=True)
@@ -162,7 +113,7 @@ def contact_params(contacts: str) -> dict:
     choice still match."""
     if contacts == "contour":
         return {}
-    from ninja_cli import contact_rollouts as cr
+    from ninja_cli.learning import contact_rollouts as cr
 
     rollout = {"share": ROLLOUT_SHARE, "paths": cr.PATHS_PER_CORE, "look_ahead_rows": cr.LOOK_AHEAD}
     return {"contacts": {"source": contacts, **rollout, "wobble": cr.WOBBLE, "max_travel": cr.MAX_TRAVEL}}

@@ -16,16 +16,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ninja_cli import policy_learning
-from ninja_cli.config import Preset
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import image_of, write_weights
 from ninja_cli.errors import NinjaError
-from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.raster import MASK_RULE
-from ninja_cli.models import image_of, write_weights
-from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
-from ninja_cli.nets.precision import Precision, described
-from ninja_cli.nets.tensorboard import epoch_log
-from ninja_cli.nets.training import TrainConfig, fit, resolved
+from ninja_cli.learning import policy_learning
+from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.learning.nets.precision import Precision, described
+from ninja_cli.learning.nets.tensorboard import epoch_log
+from ninja_cli.learning.nets.training import fit, resolved
+from ninja_cli.learning.settings import PolicySettings
 from ninja_cli.store import Store, writer
 from ninja_cli.store.refs import Ref
 from ninja_cli.store.runs import RunDir
@@ -33,27 +33,6 @@ from ninja_cli.store.store import find_matching
 
 STAGE = "train-policy"
 Progress = Callable[..., None]
-
-
-@dataclass(frozen=True)
-class PolicySettings:
-    train: TrainConfig
-    val_fraction: float = 0.1  # share of demos held out for the validation loss
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.val_fraction < 0.5:
-            raise ValueError(f"validation fraction must be in [0, 0.5), got {self.val_fraction}")
-
-
-def preset_settings(preset: Preset) -> PolicySettings:
-    """quick trains 1 200 steps of 128 (150 k samples, ~3.5 min on 2 cores) where the paper ran
-    1 000 epochs of 18 k samples; at the paper's lr 1e-4 that is far from converged (measured:
-    collision-free 0.875 at τ = 0.005 on the eval cores, 1.0 at 5e-4), so quick uses 5e-4."""
-    if preset is Preset.tiny:
-        return PolicySettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8))
-    if preset is Preset.quick:
-        return PolicySettings(TrainConfig(epochs=10, steps_per_epoch=100, batch_size=128, lr=5e-4))
-    return PolicySettings(TrainConfig(epochs=100, steps_per_epoch=1000, batch_size=32))
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import contextlib
 import dataclasses
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -24,18 +24,19 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.sac.policies import SACPolicy
 
-from ninja_cli.closed_loop import EstimateFn, LoopConfig, estimator_fn, run_episodes
-from ninja_cli.config import ImageConfig, Preset, SceneConfig
-from ninja_cli.envs.geometric import GeometricEnv
-from ninja_cli.episode_metrics import episode_metrics
-from ninja_cli.estimation import Estimator
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.methods.rl import RLMethod
-from ninja_cli.models import check_same_resolution, image_of, load_network
-from ninja_cli.nets.precision import Precision, described, resolve
-from ninja_cli.rl.energy import EnergyModel
-from ninja_cli.rl.gym_env import CuttingEnv, EnvConfig
-from ninja_cli.rl.networks import SACNetConfig, architecture, policy_kwargs, resolution_for
+from ninja_cli.config import ImageConfig, SceneConfig
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import check_same_resolution, image_of, load_network
+from ninja_cli.evaluation.closed_loop import EstimateFn, LoopConfig, estimator_fn, run_episodes
+from ninja_cli.evaluation.envs.geometric import GeometricEnv
+from ninja_cli.evaluation.episode_metrics import episode_metrics
+from ninja_cli.evaluation.methods.rl import RLMethod
+from ninja_cli.learning.estimation import Estimator
+from ninja_cli.learning.nets.precision import Precision, described, resolve
+from ninja_cli.learning.rl.energy import EnergyModel
+from ninja_cli.learning.rl.gym_env import CuttingEnv
+from ninja_cli.learning.rl.networks import SACNetConfig, architecture, policy_kwargs, resolution_for
+from ninja_cli.learning.settings import RLSettings
 from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.store import find_matching
 
@@ -48,52 +49,6 @@ LOSS_CHUNKS = 100  # points of the stored critic-loss curve
 # runs on one thread.
 CPU_THREADS = 1
 Progress = Callable[..., None]
-
-
-@dataclass(frozen=True)
-class RLSettings:
-    """SAC's budget and hyper-parameters (SB3's defaults where not stated) and the seeds."""
-
-    steps: int  # environment steps per seed
-    seeds: int = 1  # seeds seed, seed + 1, …; the best on the held-out cores is kept
-    seed: int = 0
-    held_out: int = 4  # train cores kept out of training, to pick the seed on
-    learning_starts: int = 1000  # random actions first, to fill the buffer
-    buffer_size: int = 100_000
-    batch_size: int = 256
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    train_freq: int = 1  # environment steps between gradient phases
-    gradient_steps: int = 1  # gradient steps per phase: the replay ratio is their quotient
-    env: EnvConfig = field(default_factory=EnvConfig)
-
-    def __post_init__(self) -> None:
-        if self.steps < 1 or self.seeds < 1 or self.held_out < 0:
-            raise ValueError("RL training needs steps ≥ 1, seeds ≥ 1 and held-out cores ≥ 0")
-        if self.train_freq < 1 or self.gradient_steps < 1:
-            raise ValueError("RL training needs train_freq ≥ 1 and gradient_steps ≥ 1")
-        if not 0 <= self.learning_starts < self.steps:
-            raise ValueError(f"learning_starts must be in [0, steps), got {self.learning_starts}")
-
-
-def preset_settings(preset: Preset) -> RLSettings:
-    """tiny: a few hundred steps (tests). quick: 24 000 steps at 32 px, ~15 minutes on the 2-core
-    CPU (1 000 s measured while other work shared it). At 8 000 steps SAC had only learned one
-    path far from every core (cut 0.28, docs/benchmarks.md); 24 000 reach the paper's RL shape. At
-    64 px and batch 128 a step costs ~3× more. Far from the paper's budget (not stated; SAC from
-    pixels usually takes 10⁵+ steps). paper: 3 seeds, best kept, 64 px."""
-    if preset is Preset.tiny:
-        return RLSettings(steps=300, held_out=1, learning_starts=100, buffer_size=300, batch_size=32)
-    if preset is Preset.quick:
-        return RLSettings(
-            steps=24_000,
-            learning_starts=1000,
-            buffer_size=24_000,
-            batch_size=64,
-            env=EnvConfig(max_resolution=32),
-        )
-    return RLSettings(steps=200_000, seeds=3, held_out=30, learning_starts=5000, buffer_size=50_000)
 
 
 def with_seed(settings: RLSettings, seed: int | None) -> RLSettings:

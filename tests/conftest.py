@@ -23,8 +23,9 @@ import pytest
 from filelock import FileLock
 from typer.testing import CliRunner
 
+from ninja_cli import presets
 from ninja_cli.cli import app
-from ninja_cli.config import Preset, SceneConfig, cores_preset
+from ninja_cli.config import Preset, SceneConfig
 from ninja_cli.store import Store
 from stages import gen_cores
 
@@ -46,7 +47,7 @@ def signal_handlers_restored():
 def tiny_store(tmp_path_factory: pytest.TempPathFactory) -> Store:
     """A store holding one tiny `cores` version (read-only: tests must not write to it)."""
     store = Store(tmp_path_factory.mktemp("tiny_store") / "data")
-    gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
+    gen_cores.run(store, presets.cores(Preset.tiny), SceneConfig())
     return store
 
 
@@ -94,7 +95,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Store, dict]:
 
 
 def _train_tiny(store: Store) -> dict:
-    gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
+    gen_cores.run(store, presets.cores(Preset.tiny), SceneConfig())
     result = subprocess.run(
         [
             str(Path(sys.executable).with_name("roboninja")),

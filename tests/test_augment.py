@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ninja_cli import kinematics
-from ninja_cli.augment import AugmentConfig, augment_demo
+from ninja_cli.learning.augment import AugmentConfig, augment_demo
 
 STEP = kinematics.STEP_LENGTH
 

@@ -7,12 +7,19 @@ import numpy as np
 import pytest
 import shapely
 
-from ninja_cli.closed_loop import FORWARD, RETRACT, Episode, LoopConfig, run_episodes, tolerance_raise
 from ninja_cli.config import SceneConfig
-from ninja_cli.envs.base import Moves
-from ninja_cli.envs.geometric import GeometricEnv
-from ninja_cli.episode_metrics import cut_so_far, episode_metrics, forward_path
 from ninja_cli.errors import NinjaError
+from ninja_cli.evaluation.closed_loop import (
+    FORWARD,
+    RETRACT,
+    Episode,
+    LoopConfig,
+    run_episodes,
+    tolerance_raise,
+)
+from ninja_cli.evaluation.envs.base import Moves
+from ninja_cli.evaluation.envs.geometric import GeometricEnv
+from ninja_cli.evaluation.episode_metrics import cut_so_far, episode_metrics, forward_path
 from ninja_cli.objectives import cuttable_region
 
 SCENE = SceneConfig()

@@ -6,17 +6,18 @@ import numpy as np
 import shapely
 import torch
 
-from ninja_cli import estimation, images
-from ninja_cli.config import Preset, SceneConfig, cores_preset
-from ninja_cli.contact_rollouts import MAX_CONTACTS, PATHS_PER_CORE, rollout_contacts
+from ninja_cli import images, presets
+from ninja_cli.config import Preset, SceneConfig
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.geometry.shapes import IN_DISTRIBUTION
+from ninja_cli.learning import estimation
+from ninja_cli.learning.contact_rollouts import MAX_CONTACTS, PATHS_PER_CORE, rollout_contacts
 
 SCENE = SceneConfig()
 
 
 def spline_cores(n: int) -> list[np.ndarray]:
-    config = cores_preset(Preset.quick)
+    config = presets.cores(Preset.quick)
     return [generate_core(config, SCENE, "train", IN_DISTRIBUTION, i).contour for i in range(n)]
 
 
@@ -52,7 +53,7 @@ def test_rolled_out_contacts_avoid_the_foot_that_contour_points_crowd() -> None:
 
 def test_rollout_samples_draw_only_the_cores_own_contacts() -> None:
     contours = spline_cores(6)
-    pool = estimation.build_pool(contours, cores_preset(Preset.quick).image, SCENE, rollout_seed=1)
+    pool = estimation.build_pool(contours, presets.cores(Preset.quick).image, SCENE, rollout_seed=1)
     assert pool.rollout is not None and pool.rollout_count is not None
     core = torch.arange(6).repeat(20)
     k = torch.full((len(core),), estimation.MAX_POINTS)

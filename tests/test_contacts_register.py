@@ -11,13 +11,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ninja_cli import estimation
-from ninja_cli.closed_loop import LoopConfig, estimator_fn, run_episodes
-from ninja_cli.envs.geometric import GeometricEnv
-from ninja_cli.episode_metrics import contact_registration
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.methods.greedy import GreedyMethod
-from ninja_cli.nets.training import TrainConfig
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.evaluation.closed_loop import LoopConfig, estimator_fn, run_episodes
+from ninja_cli.evaluation.envs.geometric import GeometricEnv
+from ninja_cli.evaluation.episode_metrics import contact_registration
+from ninja_cli.evaluation.methods.greedy import GreedyMethod
+from ninja_cli.learning import estimation
+from ninja_cli.learning.nets.training import TrainConfig
 from ninja_cli.store import Store
 from tests.test_precision import trained_unet
 

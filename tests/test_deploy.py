@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ninja_cli.closed_loop import LoopConfig
+from ninja_cli.evaluation.closed_loop import LoopConfig
 from ninja_cli.hardware.calibration import load_config
 from ninja_cli.store import Store
 from stages import deploy
@@ -130,7 +130,7 @@ def test_twin_deploy_through_a_separate_sensor_server(store: Store, twin, cli, t
 def test_sensor_server_killed_mid_cut_stops_within_300_ms(store: Store, twin) -> None:
     server, config_path = twin
     config = load_config(config_path)
-    from ninja_cli.geometry.coreset import CoreSet
+    from ninja_cli.datasets.coreset import CoreSet
 
     scene = CoreSet(store.open("cores@latest")).scene
     killed: list[float] = []
@@ -185,7 +185,7 @@ def test_an_exception_in_the_policy_stops_the_robot_before_anything_else(
 ) -> None:
     _, config_path = twin
     config = load_config(config_path)
-    from ninja_cli.geometry.coreset import CoreSet
+    from ninja_cli.datasets.coreset import CoreSet
 
     scene = CoreSet(store.open("cores@latest")).scene
     order: list[str] = []

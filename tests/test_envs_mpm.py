@@ -7,9 +7,9 @@ import pytest
 
 from ninja_cli import kinematics
 from ninja_cli.config import CoresConfig, Preset, SceneConfig
-from ninja_cli.envs.geometric import GeometricEnv
-from ninja_cli.envs.mpm import MpmEnv
 from ninja_cli.errors import NinjaError
+from ninja_cli.evaluation.envs.geometric import GeometricEnv
+from ninja_cli.evaluation.envs.mpm import MpmEnv
 from ninja_cli.geometry.generate import generate_core
 
 SCENE = SceneConfig()

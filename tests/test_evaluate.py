@@ -16,14 +16,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ninja_cli.closed_loop import OUTCOMES
 from ninja_cli.config import ImageConfig
-from ninja_cli.episode_metrics import bootstrap_interval
-from ninja_cli.models import write_weights
-from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.datasets.coreset import spread_first
+from ninja_cli.datasets.models import write_weights
+from ninja_cli.evaluation.closed_loop import OUTCOMES
+from ninja_cli.evaluation.episode_metrics import bootstrap_interval
+from ninja_cli.evaluation.factory import METHODS
+from ninja_cli.learning.nets.unet import UNet, UNetConfig
 from ninja_cli.store import Store, writer
 from ninja_cli.store.runs import RUNS_DIR
-from stages.evaluate import METHODS, spread_first
 from tests.test_cli import one_line_error
 
 KEYS = {"completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max", "episodes"}

@@ -10,7 +10,8 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ninja_cli.config import CoresConfig, ImageConfig, Preset, SceneConfig, cores_preset
+from ninja_cli import presets
+from ninja_cli.config import CoresConfig, ImageConfig, Preset, SceneConfig
 from ninja_cli.errors import CoreGeometryError
 from ninja_cli.geometry.generate import generate_core, generate_cores, ood_counts
 from ninja_cli.geometry.mesh import extrude, section
@@ -83,9 +84,9 @@ def test_ood_counts_spread_over_categories() -> None:
 
 
 def test_presets_have_the_papers_counts() -> None:
-    paper = cores_preset(Preset.paper)
+    paper = presets.cores(Preset.paper)
     assert (paper.n_train, paper.n_eval, paper.n_ood, paper.image.resolution) == (300, 50, 50, 256)
-    assert cores_preset(Preset.tiny).n_train < cores_preset(Preset.quick).n_train
+    assert presets.cores(Preset.tiny).n_train < presets.cores(Preset.quick).n_train
 
 
 def test_image_convention_row0_is_top_col0_is_left() -> None:
@@ -157,7 +158,7 @@ def test_config_checks_name_the_bad_value() -> None:
 
 
 def test_many_cores_rasterize_in_worker_processes_to_the_same_bits() -> None:
-    from ninja_cli.geometry.coreset import _rasterize_all
+    from ninja_cli.datasets.coreset import _rasterize_all
 
     image = ImageConfig(resolution=128)
     cores = [

@@ -11,8 +11,8 @@ import shapely
 import trimesh
 
 from ninja_cli.config import ImageConfig, SceneConfig
+from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.errors import InputFileError
-from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.geometry.io import Placement, Units, load_core_file
 from ninja_cli.geometry.mesh import extrude
 from ninja_cli.store import Store

@@ -18,15 +18,17 @@ import numpy as np
 import pytest
 import torch
 
-from ninja_cli import estimation, policy_learning
-from ninja_cli.config import ImageConfig, Preset, SceneConfig, cores_preset
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli import presets
+from ninja_cli.config import ImageConfig, Preset, SceneConfig
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import load_network, read_export
 from ninja_cli.geometry.polygon import validate_core
 from ninja_cli.geometry.shapes import BROAD_FAMILY, OOD_CATEGORIES
-from ninja_cli.models import load_network, read_export
-from ninja_cli.nets.policy import PolicyNet, PolicyNetConfig
-from ninja_cli.nets.training import TrainConfig, fit
-from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.learning import estimation, policy_learning
+from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
+from ninja_cli.learning.nets.training import TrainConfig, fit
+from ninja_cli.learning.nets.unet import UNet, UNetConfig
+from ninja_cli.learning.settings import EstimatorSettings
 from ninja_cli.store import Store
 from ninja_cli.store.runs import RUNS_DIR
 from stages import gen_cores, train_estimator
@@ -282,7 +284,7 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     other = tmp_path / "other"
     subprocess.run(["cp", "-r", str(d), str(other)], check=True)
     gen_cores.run(
-        Store(other), dataclasses.replace(cores_preset(Preset.tiny), seed=5), SceneConfig()
+        Store(other), dataclasses.replace(presets.cores(Preset.tiny), seed=5), SceneConfig()
     )  # cores@v2
     one_line_error(
         cli("augment-tolerance", "--demos", "demos@v1", "--cores", "cores@v2", "--data-dir", other),
@@ -296,8 +298,8 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
     gen_cores.run(
         Store(other),
         dataclasses.replace(
-            cores_preset(Preset.tiny),
-            image=dataclasses.replace(cores_preset(Preset.tiny).image, resolution=16),
+            presets.cores(Preset.tiny),
+            image=dataclasses.replace(presets.cores(Preset.tiny).image, resolution=16),
         ),
         SceneConfig(),
     )  # cores@v4, 16 px
@@ -328,7 +330,7 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
 
 
 def test_tensorboard_event_files_are_written(cli, fresh_store: Store, tmp_path: Path) -> None:
-    gen_cores.run(fresh_store, cores_preset(Preset.tiny), SceneConfig())
+    gen_cores.run(fresh_store, presets.cores(Preset.tiny), SceneConfig())
     logs = tmp_path / "tb"
     cli.json(
         "train-estimator",
@@ -368,4 +370,4 @@ def test_the_broad_family_is_valid_new_and_never_an_ood_generator(tiny_store: St
     assert len(free) == 2  # indices 11 and 15: a blob and a polygon
     assert set(BROAD_FAMILY).isdisjoint(OOD_CATEGORIES)
     with pytest.raises(ValueError, match="shapes"):
-        train_estimator.EstimatorSettings(TrainConfig(), shapes="ellipse")
+        EstimatorSettings(TrainConfig(), shapes="ellipse")

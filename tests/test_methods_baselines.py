@@ -9,15 +9,15 @@ from hypothesis import strategies as st
 
 from ninja_cli import images, kinematics
 from ninja_cli.config import CoresConfig, ImageConfig, SceneConfig
+from ninja_cli.evaluation.methods.base import Observation
+from ninja_cli.evaluation.methods.greedy import GreedyMethod
+from ninja_cli.evaluation.methods.nn import NNMethod
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.geometry.raster import rasterize
-from ninja_cli.methods.base import Observation
-from ninja_cli.methods.greedy import GreedyMethod
-from ninja_cli.methods.nn import NNMethod
 
 SCENE = SceneConfig()
 IMAGE = ImageConfig(resolution=64)
-START = np.array([*SCENE.knife_start, 0.0])
+START = kinematics.start_pose(SCENE)
 
 
 def box(x0: float, y0: float, x1: float, y1: float, image: ImageConfig = IMAGE) -> np.ndarray:

@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 import torch
 
-from ninja_cli import trajopt
-from ninja_cli.config import CoresConfig, Preset, SceneConfig, cores_preset
-from ninja_cli.demos import DemoSet
+from ninja_cli import presets, trajopt
+from ninja_cli.compute.executors import Executor
+from ninja_cli.config import CoresConfig, Preset, SceneConfig
+from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.errors import NinjaError
-from ninja_cli.executors import Executor
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.sim.simulator import CuttingSim
 from ninja_cli.store import Store
@@ -34,13 +34,13 @@ from stages import gen_cores, optimize_demos
 from tests.test_cli import one_line_error
 
 SCENE = SceneConfig()
-TRAJ, SIM, _ = optimize_demos.optimize_preset(Preset.tiny)
+TRAJ, SIM = presets.optimize(Preset.tiny).traj, presets.optimize(Preset.tiny).sim
 
 
 @pytest.fixture()
 def two_core_store(tmp_path: Path) -> Store:
     store = Store(tmp_path / "data")
-    gen_cores.run(store, dataclasses.replace(cores_preset(Preset.tiny), n_train=2, n_eval=0, n_ood=0), SCENE)
+    gen_cores.run(store, dataclasses.replace(presets.cores(Preset.tiny), n_train=2, n_eval=0, n_ood=0), SCENE)
     return store
 
 
@@ -244,7 +244,7 @@ def test_kill_and_resume_matches_an_uninterrupted_run(tmp_path: Path) -> None:
     for name in ("killed", "clean"):
         stores[name] = Store(tmp_path / name)
         gen_cores.run(
-            stores[name], dataclasses.replace(cores_preset(Preset.tiny), n_train=3, n_eval=0, n_ood=0), SCENE
+            stores[name], dataclasses.replace(presets.cores(Preset.tiny), n_train=3, n_eval=0, n_ood=0), SCENE
         )
     proc = subprocess.Popen(_cli(stores["killed"].root), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     runs = stores["killed"].root / RUNS_DIR

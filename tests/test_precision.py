@@ -10,13 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from ninja_cli import estimation, images, policy_learning
+from ninja_cli import images
 from ninja_cli.config import Precision
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.models import load_network
-from ninja_cli.nets import precision
-from ninja_cli.nets.training import TrainConfig, fit
-from ninja_cli.nets.unet import UNet, UNetConfig
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import load_network
+from ninja_cli.learning import estimation, policy_learning
+from ninja_cli.learning.nets import precision
+from ninja_cli.learning.nets.training import TrainConfig, fit
+from ninja_cli.learning.nets.unet import UNet, UNetConfig
 from ninja_cli.store import Store
 from stages import train_estimator
 

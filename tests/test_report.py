@@ -18,10 +18,11 @@ import numpy as np
 import pytest
 import shapely
 
-from ninja_cli.closed_loop import OUTCOMES
-from ninja_cli.config import Preset, SceneConfig, cores_preset
-from ninja_cli.episode_metrics import METRIC_NAMES
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli import kinematics, presets
+from ninja_cli.config import Preset, SceneConfig
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.evaluation.closed_loop import OUTCOMES
+from ninja_cli.evaluation.episode_metrics import METRIC_NAMES
 from ninja_cli.geometry.raster import rasterize
 from ninja_cli.report import html_report
 from ninja_cli.report.episode_plots import (
@@ -76,7 +77,7 @@ class Script:
 def scripted_episode(scene: SceneConfig, contour: np.ndarray, adaptive: bool) -> tuple[Script, str]:
     """Adaptive: two collisions, then down to the board beside the core. Non-adaptive: the
     same straight cut hits the core three times and gives up on the third, unretracted."""
-    script = Script(np.array([*scene.knife_start, 0.0]), [], [], [], [])
+    script = Script(kinematics.start_pose(scene), [], [], [], [])
     top = float(contour[:, 1].max())
     reach = max(1, int((scene.knife_start[1] - top) / scene.step_length) - 1)
     if adaptive:
@@ -203,7 +204,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Report:
     """One synthetic evaluation dataset over a tiny cores version, and its report."""
     root = tmp_path_factory.mktemp("report")
     store = Store(root / "data")
-    gen_cores.run(store, cores_preset(Preset.tiny), SceneConfig())
+    gen_cores.run(store, presets.cores(Preset.tiny), SceneConfig())
     cores = CoreSet(store.open("cores@latest"))
     ds = write_evaluation(store, cores)
     found = parent_cores(ds)

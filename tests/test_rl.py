@@ -10,17 +10,19 @@ import pytest
 import torch
 from stable_baselines3.common.env_checker import check_env
 
-from ninja_cli.closed_loop import estimator_fn
-from ninja_cli.config import ImageConfig, Preset, SceneConfig, cores_preset
-from ninja_cli.estimation import Estimator
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli import presets
+from ninja_cli.config import ImageConfig, Preset, SceneConfig
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import load_network, network_payload
+from ninja_cli.evaluation.closed_loop import estimator_fn
+from ninja_cli.evaluation.methods.base import Observation
+from ninja_cli.evaluation.methods.rl import RLMethod
 from ninja_cli.images import distance_image
-from ninja_cli.methods.base import Observation
-from ninja_cli.methods.rl import RLMethod
-from ninja_cli.models import load_network, network_payload
-from ninja_cli.rl.energy import EnergyModel
-from ninja_cli.rl.gym_env import CuttingEnv, EnvConfig
-from ninja_cli.rl.networks import ACTION_SCALE
+from ninja_cli.learning.estimation import Estimator
+from ninja_cli.learning.rl.energy import EnergyModel
+from ninja_cli.learning.rl.gym_env import CuttingEnv, EnvConfig
+from ninja_cli.learning.rl.networks import ACTION_SCALE
+from ninja_cli.learning.settings import RLSettings
 from ninja_cli.store import Store
 from stages import gen_cores, train_estimator, train_rl
 from tests.test_cli import one_line_error
@@ -35,10 +37,8 @@ DOWN = np.zeros(2, np.float32)  # θ_k = θ_v = 0: straight down, blade vertical
 def rl_store(tmp_path_factory: pytest.TempPathFactory) -> Store:
     """Tiny cores and a tiny estimator; the tests of this module add RL policies to it."""
     store = Store(tmp_path_factory.mktemp("rl") / "data")
-    gen_cores.run(store, cores_preset(Preset.tiny), SCENE)
-    train_estimator.run(
-        store, "cores@latest", train_estimator.preset_settings(Preset.tiny), device=CPU, resume=False
-    )
+    gen_cores.run(store, presets.cores(Preset.tiny), SCENE)
+    train_estimator.run(store, "cores@latest", presets.estimator(Preset.tiny), device=CPU, resume=False)
     return store
 
 
@@ -148,9 +148,7 @@ def test_energy_stand_in_charges_rotation_and_caps_at_the_limit() -> None:
 
 
 def test_sac_commits_the_best_seed_as_an_rl_policy_that_the_rl_method_runs(rl_store: Store) -> None:
-    settings = train_rl.RLSettings(
-        steps=120, seeds=2, held_out=1, learning_starts=60, buffer_size=120, batch_size=16
-    )
+    settings = RLSettings(steps=120, seeds=2, held_out=1, learning_starts=60, buffer_size=120, batch_size=16)
     summary = train_rl.run(rl_store, "cores@latest", "estimator@latest", settings, device=CPU)
     ds = rl_store.open(summary.ref)
     assert ds.attrs["kind"] == "rl" and not summary.reused

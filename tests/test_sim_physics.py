@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 import shapely
 
-from ninja_cli import kinematics
+from ninja_cli import kinematics, presets
 from ninja_cli.config import CoresConfig, Preset, SceneConfig
 from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.sim import trajectories
-from ninja_cli.sim.config import ContactConfig, MaterialConfig, SimConfig, sim_preset
+from ninja_cli.sim.config import ContactConfig, MaterialConfig, SimConfig
 from ninja_cli.sim.simulator import CuttingSim
 
 SCENE = SceneConfig()
-TINY = dataclasses.replace(sim_preset(Preset.tiny), max_actions=64)
+TINY = dataclasses.replace(presets.simulator(Preset.tiny), max_actions=64)
 CORE = generate_core(CoresConfig(), SCENE, "train", "spline3", 0).contour
 
 
@@ -127,7 +127,7 @@ def test_straight_cut_reaches_the_board_and_stays_open() -> None:
     At the tiny preset's 3-cell blade some flesh is dragged back into the lower slit, which is
     why tiny is for tests only (docs/benchmarks.md).
     """
-    sim = CuttingSim(dataclasses.replace(sim_preset(Preset.quick), max_actions=48))
+    sim = CuttingSim(dataclasses.replace(presets.simulator(Preset.quick), max_actions=48))
     sim.load([None])
     poses = straight_poses()
     result = sim.rollout(poses[None])
@@ -167,7 +167,7 @@ def test_abrupt_rotations_cost_more_energy(tiny_sim: CuttingSim) -> None:
 
 def test_energy_unit_gives_the_originals_scale_on_the_straight_cut() -> None:
     """A straight cut through a core-free block averages ≈ 0.55 per step (quick preset)."""
-    sim = CuttingSim(dataclasses.replace(sim_preset(Preset.quick), max_actions=48))
+    sim = CuttingSim(dataclasses.replace(presets.simulator(Preset.quick), max_actions=48))
     sim.load([None])
     energy = sim.rollout(straight_poses()[None]).energy[0]
     assert energy.mean() == pytest.approx(0.55, rel=0.05)
@@ -226,7 +226,7 @@ def test_particles_leaving_the_grid_are_reported() -> None:
 
 def test_three_dimensional_cut_runs_and_costs_energy() -> None:
     """3D: the same kernels extruded; a short cut into the block does work on it."""
-    cfg = dataclasses.replace(sim_preset(Preset.tiny, dim=3), max_actions=8)
+    cfg = dataclasses.replace(presets.simulator(Preset.tiny, dim=3), max_actions=8)
     sim = CuttingSim(cfg)
     sim.load([CORE])
     start = np.array([0.47, 0.205, 0.0])

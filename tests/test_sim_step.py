@@ -7,21 +7,20 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ninja_cli import kinematics
+from ninja_cli import kinematics, presets
 from ninja_cli.config import CoresConfig, Preset, SceneConfig
 from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.generate import generate_core
-from ninja_cli.sim.config import sim_preset
 from ninja_cli.sim.simulator import CuttingSim
 
 SCENE = SceneConfig()
-TINY = dataclasses.replace(sim_preset(Preset.tiny), batch=2, max_actions=8)
+TINY = dataclasses.replace(presets.simulator(Preset.tiny), batch=2, max_actions=8)
 CORE = generate_core(CoresConfig(), SCENE, "train", "spline3", 0).contour
 
 
 def cut_poses(n: int, twist: float = 0.0) -> np.ndarray:
     """A straight cut down into the block, the blade tilting by `twist` per step."""
-    start = np.array([*SCENE.knife_start, 0.0])
+    start = kinematics.start_pose(SCENE)
     actions = np.zeros((n, 2))
     actions[:, 0] = twist * np.arange(1, n + 1)
     return kinematics.poses_from_actions(start, actions)

@@ -17,8 +17,8 @@ import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.errors import RefError, SchemaError
-from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.store import Store, parse_ref, writer
 from ninja_cli.store.attrs import json_safe
 from ninja_cli.store.commit import STAGING_DIR

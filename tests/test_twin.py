@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ninja_cli.config import SceneConfig
-from ninja_cli.envs.robot import RobotEnv, RobotStop
+from ninja_cli.evaluation.envs.robot import RobotEnv, RobotStop
 from ninja_cli.hardware.calibration import TwinConfig, load_config
 from ninja_cli.hardware.twin import ContactModel
 

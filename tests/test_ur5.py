@@ -227,7 +227,7 @@ def test_an_error_in_the_control_process_shuts_down(tmp_path: Path) -> None:
 
 
 def test_a_hung_control_process_is_terminated_into_the_shutdown(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(ur5, "CLOSE_GRACE_S", 0.5)
+    monkeypatch.setattr(ur5.controller, "CLOSE_GRACE_S", 0.5)
     controller, log = make(tmp_path, hang_servo_after=5)
     with controller, pytest.raises(NinjaError, match="did not finish"):
         controller.move(scene(0.5, 0.18), 0.2)

@@ -1,4 +1,4 @@
-"""A stage killed with SIGKILL takes its worker processes with it (`ninja_cli.workers`)."""
+"""A stage killed with SIGKILL takes its worker processes with it (`ninja_cli.compute.workers`)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from typing import NamedTuple
 
 import pytest
 
-from ninja_cli.config import Preset, SceneConfig, cores_preset
+from ninja_cli import presets
+from ninja_cli.config import Preset, SceneConfig
 from ninja_cli.store import Store
 from stages import gen_cores
 
@@ -100,7 +101,7 @@ def _roboninja(*args: str) -> list[str]:
 
 def test_optimize_demos_workers_die_with_it(tmp_path: Path) -> None:
     store = Store(tmp_path / "data")
-    cores = dataclasses.replace(cores_preset(Preset.tiny), n_train=2, n_eval=0, n_ood=0)
+    cores = dataclasses.replace(presets.cores(Preset.tiny), n_train=2, n_eval=0, n_ood=0)
     gen_cores.run(store, cores, SceneConfig())
     cmd = _roboninja("optimize-demos", "--preset", "tiny", "--workers", "2", "--batch", "1", "--iters", "50")
     _kill_once_workers_compute([*cmd, "--data-dir", str(store.root), "--json"], 2, tmp_path)

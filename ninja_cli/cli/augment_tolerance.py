@@ -6,6 +6,7 @@ from typing import Annotated
 
 import typer
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, user_errors
 from ninja_cli.cli.options import DataDir, JsonOut, PresetOpt, open_store, replace_checked
 from ninja_cli.config import Preset
@@ -43,11 +44,10 @@ def augment_tolerance(
     Example: roboninja augment-tolerance --demos demos@latest --samples-per-step 32
     """
     from stages import augment_tolerance as stage
-    from stages.train import augment_preset
 
     with user_errors():
         config = replace_checked(
-            augment_preset(preset, not non_adaptive),
+            presets.augment(preset, not non_adaptive),
             tolerance_range=tolerance_range,
             funnel_std=funnel_std,
             samples_per_step=samples_per_step,

@@ -188,7 +188,7 @@ def export_cmd(
 
     Example: roboninja data export policy@latest my_policy/
     """
-    from ninja_cli.models import export
+    from ninja_cli.datasets.models import export
 
     with user_errors():
         written = export(open_store(data_dir).open(ref), folder)

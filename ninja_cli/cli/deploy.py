@@ -13,7 +13,7 @@ from rich.table import Table
 
 from ninja_cli.cli.console import emit_json, err, out, user_errors
 from ninja_cli.cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
-from ninja_cli.config import Precision
+from ninja_cli.config import CORE_THRESHOLD, Precision
 from ninja_cli.errors import ConfigError, NinjaError
 
 
@@ -113,7 +113,7 @@ def deploy(
         typer.Option(help="The twin's world: geometric, or mpm (adds simulated energy and physical cut)."),
     ] = "geometric",
     threshold: Annotated[
-        float | None, typer.Option(help="S_thr, the estimator's mask threshold (0.3).")
+        float | None, typer.Option(help=f"S_thr, the estimator's mask threshold ({CORE_THRESHOLD}).")
     ] = None,
     max_moves: Annotated[
         int | None, typer.Option(help="Step cap per cut, retractions included (300).")
@@ -141,7 +141,7 @@ def deploy(
         roboninja deploy --robot ur5 --dry-run --angles -45,0,45
         roboninja deploy --robot ur5 --config my-ur5.toml --yes-move-the-robot
     """
-    from ninja_cli.closed_loop import LoopConfig
+    from ninja_cli.evaluation.closed_loop import LoopConfig
     from stages import deploy as stage
 
     with user_errors():
@@ -172,7 +172,7 @@ def deploy(
             )
             return
         from ninja_cli.config import SceneConfig
-        from ninja_cli.geometry.coreset import CoreSet
+        from ninja_cli.datasets.coreset import CoreSet
 
         scene = CoreSet(store.open(cores_ref, expect_kind="cores")).scene if cores_ref else SceneConfig()
 
@@ -248,10 +248,10 @@ def _dry_run(
     store, cfg, cores_ref, indices, method, estimator, policy, angles, loop, precision, json_out
 ) -> None:
     from ninja_cli.config import SceneConfig
-    from ninja_cli.nets.precision import resolve
+    from ninja_cli.learning.nets.precision import resolve
     from stages import deploy as stage
 
-    core_set, chosen, contours = stage._contours(store, cores_ref, indices, None)
+    core_set, chosen, contours = stage.select_contours(store, cores_ref, indices, None)
     scene = core_set.scene if core_set is not None else SceneConfig()
     _, _, the_method, estimate = stage.load_policy(
         store,

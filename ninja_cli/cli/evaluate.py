@@ -9,11 +9,12 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
-from ninja_cli.config import Precision, Preset
+from ninja_cli.compute.executors import Executor
+from ninja_cli.config import CORE_THRESHOLD, Precision, Preset
 from ninja_cli.errors import ConfigError
-from ninja_cli.executors import Executor
 
 ABLATE_CHOICES = ("threshold", "tolerance-increment", "retract-steps")
 
@@ -24,7 +25,7 @@ def _loop(
     tolerance_increment: float | None,
     max_moves: int | None,
 ):
-    from ninja_cli.closed_loop import LoopConfig
+    from ninja_cli.evaluation.closed_loop import LoopConfig
 
     return replace_checked(
         LoopConfig(),
@@ -67,7 +68,7 @@ def evaluate(
         typer.Option(help="Episodes per job, run in lockstep. Default: all (geometric), ≤ 4 (mpm)."),
     ] = None,
     threshold: Annotated[
-        float | None, typer.Option(help="S_thr, the estimator's mask threshold (0.3).")
+        float | None, typer.Option(help=f"S_thr, the estimator's mask threshold ({CORE_THRESHOLD}).")
     ] = None,
     retract_steps: Annotated[
         int | None, typer.Option(help="R_dis, moves retracted after a collision (8).")
@@ -136,10 +137,22 @@ def evaluate(
         loop = _loop(threshold, retract_steps, tolerance_increment, max_moves)
         settings = stage.RunSettings(executor, workers, ray_address, batch)
         store = open_store(data_dir)
-        models = {"estimator_ref": estimator, "policy_ref": policy, "loop": loop, "precision": precision}
+        from stages import ablate as ablation
 
-        def limit_for(each_env: str) -> int | None:
-            return stage.default_limit(each_env, preset) if limit is None else limit
+        def request(each_env: str, rule: str, chosen: list[str]) -> stage.EvaluationRequest:
+            return stage.EvaluationRequest(
+                cores,
+                chosen,
+                splits,
+                each_env,
+                preset,
+                estimator=estimator,
+                policy=policy,
+                loop=loop,
+                precision=precision,
+                collision=rule,
+                limit=presets.evaluation_cores(each_env, preset) if limit is None else limit,
+            )
 
         if ablate is not None:
             if ablate not in ABLATE_CHOICES:
@@ -147,18 +160,8 @@ def evaluate(
             if len(envs) > 1 or len(rules) > 1:
                 raise ConfigError("--ablate sweeps one env and one collision rule at a time")
             with progress_bars() as on_step:
-                result = stage.ablate(
-                    store,
-                    cores,
-                    ablate,
-                    splits,
-                    envs[0],
-                    preset,
-                    settings,
-                    collision=rules[0],
-                    limit=limit_for(envs[0]),
-                    on_step=on_step,
-                    **models,
+                result = ablation.ablate(
+                    store, ablate, request(envs[0], rules[0], ["roboninja"]), settings, on_step=on_step
                 )
             _report_ablation(result, store.root / "tables", json_out)
             return
@@ -167,19 +170,7 @@ def evaluate(
         for each_env in envs:
             for rule in rules:
                 with progress_bars() as on_step:
-                    summary = stage.run(
-                        store,
-                        cores,
-                        chosen,
-                        splits,
-                        each_env,
-                        preset,
-                        settings,
-                        collision=rule,
-                        limit=limit_for(each_env),
-                        on_step=on_step,
-                        **models,
-                    )
+                    summary = stage.run(store, request(each_env, rule, chosen), settings, on_step=on_step)
                 tables = _write_tables(summary, store.root / "tables")
                 if not json_out:
                     _print_summary(summary, tables)
@@ -205,7 +196,7 @@ def _items(text: str, option: str) -> list[str]:
 
 
 def _json_block(summary, tables: list[Path]) -> dict:
-    from ninja_cli.episode_metrics import TABLE_KEYS as keys
+    from ninja_cli.evaluation.episode_metrics import TABLE_KEYS as keys
 
     return {
         "ref": summary.ref,
@@ -302,6 +293,7 @@ def _write_reports(store, summaries: list, folder: Path, workers: int) -> Path:
 
 
 def _write_report(store, ref: str, folder: Path, workers: int) -> Path:
+    from ninja_cli.report.ablation_plot import ablation_figure
     from ninja_cli.report.html_report import write_report
     from ninja_cli.report.plots import parent_cores
 
@@ -309,7 +301,8 @@ def _write_report(store, ref: str, folder: Path, workers: int) -> Path:
     cores = parent_cores(ds)
     assert cores is not None  # its cores were just read
     # the ablation figures of this env made so far (`--ablate`) join the report
-    ablations = sorted((store.root / "tables").glob(f"ablation-*-{ds.attrs['env']}.png"))
+    figures = (ablation_figure(store.root / "tables", p, ds.attrs["env"]) for p in ABLATE_CHOICES)
+    ablations = sorted(f for f in figures if f.is_file())
     with progress_bars() as on_step:
         return write_report(
             ds,
@@ -322,14 +315,12 @@ def _write_report(store, ref: str, folder: Path, workers: int) -> Path:
 
 
 def _report_ablation(result, folder: Path, json_out: bool) -> None:
-    from ninja_cli.report.ablation_plot import plot_ablation
+    from ninja_cli.report.ablation_plot import ablation_figure, plot_ablation
 
-    stem = f"ablation-{result.parameter}-{result.env}"
+    figure = ablation_figure(folder, result.parameter, result.env)
     folder.mkdir(parents=True, exist_ok=True)
-    figure = plot_ablation(
-        result.parameter, result.values, result.results, result.splits, folder / f"{stem}.png"
-    )
-    data = folder / f"{stem}.json"
+    plot_ablation(result.parameter, result.values, result.results, result.splits, figure, result.default)
+    data = figure.with_suffix(".json")
     data.write_text(
         json.dumps(
             {

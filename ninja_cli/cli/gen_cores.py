@@ -8,9 +8,10 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.cli.options import DataDir, JsonOut, open_store, replace_checked
-from ninja_cli.config import Preset, SceneConfig, cores_preset
+from ninja_cli.config import Preset, SceneConfig
 
 
 def print_cores_summary(summary, verb: str) -> None:
@@ -60,7 +61,7 @@ def gen_cores(
     from stages import gen_cores as stage
 
     with user_errors():
-        config = cores_preset(preset)
+        config = presets.cores(preset)
         config = replace_checked(
             config,
             n_train=n_train,

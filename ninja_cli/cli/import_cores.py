@@ -7,10 +7,11 @@ from typing import Annotated
 
 import typer
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, progress_bars, user_errors
 from ninja_cli.cli.gen_cores import print_cores_summary
 from ninja_cli.cli.options import DataDir, JsonOut, open_store, replace_checked
-from ninja_cli.config import Placement, Preset, SceneConfig, Units, cores_preset
+from ninja_cli.config import Placement, Preset, SceneConfig, Units
 
 
 def import_cores(
@@ -40,7 +41,7 @@ def import_cores(
     from stages import import_cores as stage
 
     with user_errors():
-        image = replace_checked(cores_preset(preset).image, resolution=resolution)
+        image = replace_checked(presets.cores(preset).image, resolution=resolution)
         with progress_bars() as on_step:
             summary = stage.run(
                 open_store(data_dir),

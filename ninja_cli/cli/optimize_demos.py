@@ -8,11 +8,12 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.cli.options import DataDir, JsonOut, open_store, replace_checked
+from ninja_cli.compute.executors import Executor
 from ninja_cli.config import Preset
 from ninja_cli.errors import ConfigError
-from ninja_cli.executors import Executor
 
 
 def optimize_demos(
@@ -53,16 +54,16 @@ def optimize_demos(
 
     Example: roboninja optimize-demos --preset quick --workers 2
     """
-    from ninja_cli.sim.config import sim_preset
     from stages import optimize_demos as stage
 
     with user_errors():
-        traj, sim, default_batch = stage.optimize_preset(preset)
-        eval_sim = stage.evaluation_preset(preset) if dim == 2 else None
+        optimize = presets.optimize(preset)
+        traj, sim, default_batch = optimize.traj, optimize.sim, optimize.batch
+        eval_sim = optimize.evaluation if dim == 2 else None
         if dim not in (2, 3):
             raise ConfigError(f"--dim must be 2 or 3, got {dim}")
         if dim == 3:
-            sim = dataclasses.replace(sim_preset(preset, 3), max_actions=traj.n_actions)
+            sim = dataclasses.replace(presets.simulator(preset, 3), max_actions=traj.n_actions)
         traj = replace_checked(traj, iters=iters, lr=lr, collision_weight=collision_weight)
         if workers < 1 or (batch is not None and batch < 1) or max_failures < 0:
             raise ConfigError("--workers and --batch must be at least 1, --max-failures at least 0")

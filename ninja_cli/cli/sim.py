@@ -10,6 +10,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, err, out, progress_bars, user_errors
 from ninja_cli.cli.options import DataDir, JsonOut, open_store
 from ninja_cli.config import Preset
@@ -31,20 +32,19 @@ def _check_arch(arch: str) -> None:
 
 
 def _config(preset: Preset, dim: int, precision: str, arch: str):
-    from ninja_cli.sim.config import sim_preset
 
     if dim not in (2, 3):
         raise ConfigError(f"--dim must be 2 or 3, got {dim}")
     if precision not in ("f32", "f64"):
         raise ConfigError(f"--precision must be f32 or f64, got {precision}")
     _check_arch(arch)
-    return dataclasses.replace(sim_preset(preset, dim), precision=precision, arch=arch)
+    return dataclasses.replace(presets.simulator(preset, dim), precision=precision, arch=arch)
 
 
 def _contour(core: str, index: int, data_dir: Path | None) -> np.ndarray | None:
     if core.lower() == "none":
         return None
-    from ninja_cli.geometry.coreset import CoreSet
+    from ninja_cli.datasets.coreset import CoreSet
 
     cores = CoreSet(open_store(data_dir).open(core, expect_kind="cores"))
     if not 0 <= index < len(cores):

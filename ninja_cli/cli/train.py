@@ -7,6 +7,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.cli.options import (
     DataDir,
@@ -17,9 +18,9 @@ from ninja_cli.cli.options import (
     TensorboardOpt,
     open_store,
 )
+from ninja_cli.compute.executors import Executor
 from ninja_cli.config import Precision, Preset
 from ninja_cli.errors import ConfigError
-from ninja_cli.executors import Executor
 
 
 def train(
@@ -55,14 +56,14 @@ def train(
 
     Example: roboninja gen-cores --preset quick && roboninja train --preset quick --workers 2
     """
-    from ninja_cli.nets.training import resolve_device
+    from ninja_cli.learning.nets.training import resolve_device
     from stages import optimize_demos
     from stages import train as stage
 
     with user_errors():
         if workers < 1:
             raise ConfigError("--workers must be at least 1")
-        _, _, batch = optimize_demos.optimize_preset(preset)
+        batch = presets.optimize(preset).batch
         settings = optimize_demos.RunSettings(executor, workers, ray_address, 0, batch)
         with progress_bars() as on_step:
             summary = stage.run(

@@ -7,6 +7,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.cli.options import (
     DataDir,
@@ -66,13 +67,13 @@ def train_estimator(
 
     Example: roboninja train-estimator --preset quick --extra-cores 1000
     """
-    from ninja_cli.nets.training import resolve_device
+    from ninja_cli.learning.nets.training import resolve_device
     from stages import train_estimator as stage
 
     with user_errors():
         settings = checked(
             lambda: stage.with_overrides(
-                stage.preset_settings(preset), epochs, extra_cores, precision, shapes, core_weight, contacts
+                presets.estimator(preset), epochs, extra_cores, precision, shapes, core_weight, contacts
             )
         )
         with progress_bars() as on_step:

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.table import Table
 
+from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.cli.options import (
     DataDir,
@@ -86,7 +87,7 @@ def train_policy(
     Example: roboninja train-policy --data policy-data@v1 --preset quick
     Example: roboninja train-policy --kind rl --cores cores@v1 --estimator estimator@v1
     """
-    from ninja_cli.nets.training import resolve_device
+    from ninja_cli.learning.nets.training import resolve_device
 
     with user_errors():
         if kind is PolicyKind.rl:
@@ -121,9 +122,7 @@ def train_policy(
 
         store = open_store(data_dir)
         data_ref = _policy_data(store, data, kind.value if kind else None)
-        settings = checked(
-            lambda: stage.with_overrides(stage.preset_settings(preset), epochs, precision, seed)
-        )
+        settings = checked(lambda: stage.with_overrides(presets.policy(preset), epochs, precision, seed))
         with progress_bars() as on_step:
             summary = stage.run(
                 store,
@@ -164,7 +163,6 @@ def _policy_data(store: Store, data: str | None, kind: str | None) -> str:
     """The policy-data ref to learn from: `data` (which must be of `kind`, if given), else the
     newest version of `kind`, else policy-data@latest."""
     from ninja_cli.errors import NinjaError
-    from ninja_cli.store.refs import Ref
 
     if data is not None:
         ds = store.open(data, expect_kind="policy-data")
@@ -175,10 +173,9 @@ def _policy_data(store: Store, data: str | None, kind: str | None) -> str:
         return ds.ref
     if kind is None:
         return "policy-data@latest"
-    for version in reversed(store.versions("policy-data")):
-        ds = store.open(Ref("policy-data", version=version))
-        if ds.attrs["kind"] == kind:
-            return ds.ref
+    ds = store.newest("policy-data", kind=kind)
+    if ds is not None:
+        return ds.ref
     flag = " --non-adaptive" if kind == PolicyKind.non_adaptive.value else ""
     raise NinjaError(f"the store has no {kind} policy-data; make it with `roboninja augment-tolerance{flag}`")
 
@@ -196,7 +193,7 @@ def _train_rl(
     """train-policy --kind rl: the SAC baseline, its closed-loop validation printed per split."""
     from stages import train_rl as stage
 
-    settings = stage.with_seed(stage.preset_settings(preset), seed)
+    settings = stage.with_seed(presets.rl(preset), seed)
     with progress_bars() as on_step:
         summary = stage.run(
             store,

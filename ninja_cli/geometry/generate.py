@@ -12,7 +12,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ninja_cli.config import CoresConfig, SceneConfig
-from ninja_cli.geometry.coreset import SPLITS, Core
+from ninja_cli.geometry.core import SPLITS, Core
 from ninja_cli.geometry.polygon import validate_core
 from ninja_cli.geometry.shapes import CATEGORIES, IN_DISTRIBUTION, OOD_CATEGORIES, make_shape
 

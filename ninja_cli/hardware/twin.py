@@ -82,7 +82,7 @@ class SimRobot:
         self.transform_config = config.transform
         self.transform = Transform(config.transform)
         self.contact = ContactModel(scene, world, config.transform.meters_per_unit)
-        start = np.array([*scene.knife_start, 0.0])
+        start = kinematics.start_pose(scene)
         self.target = self.transform.scene_to_robot(start)[0]
         self.actual = self.target.copy()
         self.calls: list[str] = []

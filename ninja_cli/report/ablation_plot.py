@@ -18,20 +18,26 @@ AXIS_LABELS = {
 }
 
 
+def ablation_figure(folder: Path, parameter: str, env: str) -> Path:
+    """Where `evaluate --ablate` draws a sweep's figure (its data beside it, as .json), and where
+    the report finds it."""
+    return folder / f"ablation-{parameter}-{env}.png"
+
+
 def plot_ablation(
     parameter: str,
     values: list[float],
     results: list[dict[str, dict[str, float]]],
     splits: list[str],
     path: Path,
+    default: float | None = None,
 ) -> Path:
-    """Two panels side by side, one line per split; the paper's default marked."""
+    """Two panels side by side, one line per split; the paper's value (`default`) marked."""
     fig, (ax_cut, ax_col) = plt.subplots(1, 2, figsize=(8.5, 3.2))
     for split in splits:
         name = SPLIT_LABELS.get(split, split)
         ax_cut.plot(values, [r[split]["cut_mass"] for r in results], "o-", label=name)
         ax_col.plot(values, [r[split]["collision_ratio"] for r in results], "o-", label=name)
-    default = {"threshold": 0.3, "tolerance-increment": 0.005, "retract-steps": 8}.get(parameter)
     for ax, title in ((ax_cut, "cut mass ratio ↑"), (ax_col, "collision ratio ↓")):
         if default is not None:
             ax.axvline(default, color="0.6", ls=":", lw=1)

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.patches import Polygon, Rectangle
 
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.datasets.coreset import CoreSet
 
 MEAT_COLOUR = "#f2c7a5"
 CORE_COLOUR = "#6b5a4e"

@@ -14,8 +14,8 @@ from matplotlib.patches import Polygon, Rectangle
 
 from ninja_cli import kinematics
 from ninja_cli.config import SceneConfig
-from ninja_cli.demos import DemoSet
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.sim.trajectories import initial_design
 
 MEAT, CORE, INIT, OPT = "#f2c7a5", "#6b5a4e", "0.5", "#2b6cb0"

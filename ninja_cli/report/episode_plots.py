@@ -26,7 +26,7 @@ from matplotlib.patches import Patch, Polygon, Rectangle
 
 from ninja_cli import kinematics
 from ninja_cli.config import ImageConfig, SceneConfig
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.report.table import SPLIT_LABELS, label
 from ninja_cli.store.store import Dataset
 
@@ -137,7 +137,7 @@ class Evaluation:
             split=self.split(e),
             outcome=self.outcome(e),
             core_index=int(self.core_index[e]),
-            start=np.array([*self.scene.knife_start, 0.0]),
+            start=kinematics.start_pose(self.scene),
             poses=g["data/pose"][rows],
             move=g["data/move"][rows],
             collision=g["data/collision"][rows],

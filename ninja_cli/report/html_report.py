@@ -20,8 +20,9 @@ from urllib.parse import quote
 
 import numpy as np
 
+from ninja_cli.compute.workers import spawn_pool
+from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.errors import NinjaError
-from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.report.episode_plots import (
     RETRACT,
     EpisodeRecord,
@@ -32,7 +33,6 @@ from ninja_cli.report.episode_plots import (
 )
 from ninja_cli.report.table import COLUMNS, SPLIT_LABELS, cell, label
 from ninja_cli.store.store import Dataset, Store
-from ninja_cli.workers import spawn_pool
 
 HIGHER_IS_BETTER = frozenset({"completion", "cut_mass"})  # Table I's ↑ columns; the rest are ↓
 SUMMARY = "summary.png"

@@ -19,10 +19,11 @@ import torch
 from matplotlib.colors import ListedColormap
 from matplotlib.patches import Polygon, Rectangle
 
-from ninja_cli import estimation, images, policy_learning
-from ninja_cli.control import kinematic
-from ninja_cli.geometry.coreset import CoreSet
-from ninja_cli.models import image_of, load_network
+from ninja_cli import images
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.models import image_of, load_network
+from ninja_cli.evaluation import kinematic
+from ninja_cli.learning import estimation, policy_learning
 from ninja_cli.store.store import Dataset
 
 MEAT, CORE_EDGE, EST, TRUE_CORE = "#f2c7a5", "#333333", "#8b4513", "#9a9a9a"

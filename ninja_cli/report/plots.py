@@ -5,9 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from ninja_cli.demos import DemoSet
+from ninja_cli.datasets.coreset import CoreSet
+from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.errors import NinjaError
-from ninja_cli.geometry.coreset import CoreSet
 from ninja_cli.report.cores_plot import plot_cores
 from ninja_cli.report.demos_plot import plot_demos
 from ninja_cli.store.refs import Ref

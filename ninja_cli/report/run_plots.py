@@ -13,7 +13,7 @@ import numpy as np
 from matplotlib.patches import Polygon, Rectangle
 
 from ninja_cli.config import ImageConfig, SceneConfig
-from ninja_cli.geometry.coreset import CoreSet
+from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.report.episode_plots import (
     CONTACT,
     ESTIMATE,

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from ninja_cli import kinematics
+from ninja_cli import kinematics, presets
 from ninja_cli.config import Preset, SceneConfig
 from ninja_cli.errors import NinjaError
-from ninja_cli.sim.config import SimConfig, sim_preset
+from ninja_cli.sim.config import SimConfig
 from ninja_cli.sim.simulator import CuttingSim
 from ninja_cli.sim.trajectories import straight
 
@@ -55,7 +55,7 @@ def _straight_poses(n: int, batch: int = 1) -> np.ndarray:
 def task_ours_forward(
     dim: int = 2, preset: str = "", n_actions: int = 10, batch: int = 1, arch: str = "cpu"
 ) -> dict[str, Any]:
-    cfg = _mpm99_config() if not preset else sim_preset(Preset(preset), dim)
+    cfg = _mpm99_config() if not preset else presets.simulator(Preset(preset), dim)
     cfg = dataclasses.replace(cfg, batch=batch, max_actions=max(n_actions, 2), arch=arch)
     t0 = time.perf_counter()
     sim = CuttingSim(cfg)
@@ -122,7 +122,7 @@ def task_gradient(
 ) -> dict[str, Any]:
     """Forward (no-grad, fused) vs the gradient pass (forward with checkpoints, then backward)."""
     cfg = dataclasses.replace(
-        sim_preset(Preset(preset), dim), max_actions=max(n_actions, 2), batch=batch, arch=arch
+        presets.simulator(Preset(preset), dim), max_actions=max(n_actions, 2), batch=batch, arch=arch
     )
     plain = CuttingSim(cfg)
     plain.load([None] * batch)
@@ -153,7 +153,7 @@ def task_gradient(
 def task_compile(dim: int = 3, grad: bool = False, arch: str = "cpu") -> dict[str, Any]:
     """Time to build and run one action, or a 2-action gradient that needs every kernel
     (dominated by compiling or loading kernels)."""
-    cfg = dataclasses.replace(sim_preset(Preset.tiny, dim), max_actions=2, arch=arch)
+    cfg = dataclasses.replace(presets.simulator(Preset.tiny, dim), max_actions=2, arch=arch)
     t0 = time.perf_counter()
     sim = CuttingSim(cfg, requires_grad=grad)
     sim.load([None])

@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from ninja_cli.config import Preset, SceneConfig
+from ninja_cli.config import SceneConfig
 
 Precision = Literal["f32", "f64"]
 Arch = Literal["cpu", "cuda"]
@@ -133,18 +133,3 @@ class SimConfig:
     @property
     def frames_per_chunk(self) -> int:
         return self.chunk_actions * self.substeps_per_action + 1
-
-
-def sim_preset(preset: Preset, dim: int = 2) -> SimConfig:
-    """tiny: seconds, for tests; quick: a laptop demo; paper: converged to a few percent.
-
-    docs/benchmarks.md has the convergence table these were chosen from.
-    """
-    if dim == 3:
-        dx = {Preset.tiny: 0.01, Preset.quick: 0.00625, Preset.paper: 1.0 / 128}[preset]
-        return SimConfig(dim=3, dx=dx, stiffness_scale=1.0 / 16 if preset is Preset.tiny else 1.0 / 8)
-    if preset is Preset.tiny:
-        return SimConfig(dx=0.01, stiffness_scale=1.0 / 16)
-    if preset is Preset.quick:
-        return SimConfig(dx=0.005, stiffness_scale=1.0 / 8)
-    return SimConfig(dx=0.0025, stiffness_scale=1.0 / 4)

@@ -117,7 +117,7 @@ class CuttingSim:
         self._check_alive()
         if self.n_scenes == 0:
             raise NinjaError("load scenes before resetting the simulator")
-        start = np.array([*self.config.scene.knife_start, 0.0])
+        start = kinematics.start_pose(self.config.scene)
         poses = np.tile(start, (self.n_scenes, 1)) if poses is None else np.array(poses, dtype=np.float64)
         self._check_step_poses(poses)
         self._write_frame0(self._initial_state)

@@ -21,7 +21,7 @@ def steps_to_board(scene: SceneConfig, y0: float | None = None) -> int:
 
 def straight(scene: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
     """(start, actions): straight down from the knife start until the tip reaches the board."""
-    start = np.array([*scene.knife_start, 0.0])
+    start = kinematics.start_pose(scene)
     return start, np.zeros((steps_to_board(scene), 2))
 
 
@@ -33,7 +33,7 @@ def initial_design(
     Down and away from the core (θ_v = −0.471 rad, the original's −0.3 × 1.57) for 24
     steps, then straight down; the blade stays vertical.
     """
-    start = np.array([*scene.knife_start, 0.0])
+    start = kinematics.start_pose(scene)
     actions = np.zeros((n_actions, 2))
     actions[:away_steps, 1] = away_rad
     return start, actions

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -120,6 +121,30 @@ class Store:
         path = self.version_path(kind, version)
         return Dataset(kind, version, path, open_version_group(path, kind, f"{kind}@v{version}"))
 
+    def newest(
+        self,
+        of: str,
+        match: Callable[[Dataset], bool] | None = None,
+        *,
+        skip_unreadable: bool = False,
+        **attrs: Any,
+    ) -> Dataset | None:
+        """The newest committed version of kind `of` whose attributes hold `attrs` and that `match`
+        accepts, or None. An unreadable version raises, unless `skip_unreadable`."""
+        if not self.root.is_dir():
+            return None
+        for version in reversed(self.versions(of)):
+            try:
+                ds = self.open(Ref(of, version=version))
+            except (SchemaError, RefError):
+                if skip_unreadable:
+                    continue
+                raise
+            found = ds.attrs
+            if all(found.get(k) == v for k, v in attrs.items()) and (match is None or match(ds)):
+                return ds
+        return None
+
 
 def open_version_group(path: Path, kind: str, where: str) -> zarr.Group:
     """Open a version folder as consolidated zarr v2 and validate it against `kind`'s schema."""
@@ -146,18 +171,4 @@ def find_matching(
 
     want_params = json.loads(json.dumps(json_safe(params)))
     want_parents = [p.as_parent() for p in parents]
-    if not store.root.is_dir():
-        return None
-    for version in reversed(store.versions(kind)):
-        try:
-            ds = store.open(Ref(kind, version=version))
-        except (SchemaError, RefError):
-            continue
-        attrs = ds.attrs
-        if (
-            attrs.get("stage") == stage
-            and attrs.get("params") == want_params
-            and attrs.get("parents") == want_parents
-        ):
-            return ds
-    return None
+    return store.newest(kind, skip_unreadable=True, stage=stage, params=want_params, parents=want_parents)

@@ -1,1 +1,0 @@
-"""Running cutting policies: kinematic rollouts now; the closed-loop executor builds on them."""

@@ -1,0 +1,119 @@
+"""Collision points where a rolled-out cutting path meets a core: the state estimator's inputs as
+the closed loop makes them.
+
+Points spread over the touchable contour (`images.touchable_points`) are not where knives touch:
+in the closed loop's contacts (geometric env, 50 + 50 cores, every method) 1–8% lie in the
+lowest fifth of the core's height against 32% of the touchable points, and 30–70% in the top
+fifth. A knife follows an estimate of the core at some tolerance and meets the true core where
+the estimate under-covers it, so the paths here do the same: each follows the front of another
+core of the pool (a stand-in for a wrong estimate) at a random tolerance, clear of what that
+front holds in the next 1 cm below the knife, plus a smooth random
+offset, from the knife's start pose down to the board with the real kinematics (one
+`step_length` per move, travel angle limited). A move whose end pose puts the tip in or on the
+core is a contact, the paper's rule; the knife then retracts `RETRACT_STEPS` moves along its path
+and, as in the closed loop, the path's clearance rises by τ+ over the R_dis moves from there and
+decays after, and its estimate learns the contact: its front near that height moves to it.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import shapely
+
+from ninja_cli import kinematics
+from ninja_cli.config import SceneConfig
+from ninja_cli.images import TOLERANCE_RANGE
+
+PATHS_PER_CORE = 16
+RETRACT_STEPS = 8  # the closed loop's R_dis
+BUMP = 0.005  # its τ+
+DECAY_STEPS = 5  # its decay_steps
+LOOK_AHEAD = 10  # rows (half steps, 1 cm): a path keeps clear of the estimate this far below it
+LEARN_ROWS = 3  # rows (half steps) either side of a contact the next estimate moves its front to it
+MAX_CONTACTS = 11  # an episode ends at its 11th collision
+MAX_TRAVEL = 1.0  # rad: the steepest sideways travel a path takes
+WOBBLE = 0.01  # scene units: amplitude bound of a path's smooth offset
+
+
+def fronts(contours: list[np.ndarray], rows: np.ndarray, scene: SceneConfig) -> np.ndarray:
+    """(n, len(rows)) the leftmost x of each core at heights `rows`, the block's back face where
+    a row has no core (a path planned on that estimate cuts through there)."""
+    x0, x1 = scene.meat_lower[0] - 0.05, scene.meat_upper[0] + 0.05
+    lines = shapely.linestrings(
+        np.stack(
+            [np.stack([np.full_like(rows, x0), rows], 1), np.stack([np.full_like(rows, x1), rows], 1)], 1
+        )
+    )
+    out = np.full((len(contours), len(rows)), scene.meat_upper[0])
+    for i, contour in enumerate(contours):
+        cut = shapely.intersection(lines, shapely.Polygon(contour))
+        hit = ~shapely.is_empty(cut)
+        out[i, hit] = shapely.bounds(cut[hit])[:, 0]
+    return out
+
+
+def raise_profile() -> np.ndarray:
+    """Clearance added per row (rows are half a step apart) from where a retraction ends: the
+    closed loop's R_dis moves at τ+, then its linear decay."""
+    decay = BUMP * (DECAY_STEPS - 1 - np.arange(DECAY_STEPS)) / DECAY_STEPS
+    return np.repeat(np.concatenate([np.full(RETRACT_STEPS, BUMP), decay]), 2)
+
+
+def rollout_contacts(
+    contours: list[np.ndarray], scene: SceneConfig, rng: np.random.Generator, paths: int = PATHS_PER_CORE
+) -> list[np.ndarray]:
+    """Per core, the (m, 2) contacts of `paths` rolled-out cuts (m may be 0)."""
+    n = len(contours)
+    step = scene.step_length
+    top, board = scene.knife_start[1], scene.meat_lower[1]
+    rows = np.arange(top, board - step, -step / 2)
+    b = n * paths
+    owner = np.repeat(np.arange(n), paths)
+    guide = (owner + rng.integers(1, max(n, 2), b)) % max(n, 1)
+    estimate = fronts(contours, rows, scene)[guide]  # (b, rows): the front each path plans on
+    clearance = np.zeros_like(estimate)
+    tolerance = TOLERANCE_RANGE * rng.uniform(0.0, 1.0, b) ** 2  # mostly small, as a loop starts at 0
+    amp = rng.uniform(0.0, WOBBLE / 2, (b, 2))
+    freq = rng.uniform(0.0, 2 * np.pi / (top - board), (b, 2))
+    phase = rng.uniform(0.0, 2 * np.pi, (b, 2))
+    profile = raise_profile()
+    cores = np.array([shapely.Polygon(c) for c in contours], dtype=object)[owner]
+    shapely.prepare(cores)
+
+    def row(y: np.ndarray) -> np.ndarray:
+        return np.clip(np.round((top - y) / (step / 2)).astype(int), 0, len(rows) - 1)
+
+    pose = np.tile(kinematics.start_pose(scene), (b, 1))  # the blade stays vertical
+    history = collections.deque([pose.copy()], maxlen=RETRACT_STEPS + 1)
+    contacts = np.zeros(b, int)
+    done = np.zeros(b, bool)
+    found: list[list[np.ndarray]] = [[] for _ in range(n)]
+    lane = np.arange(b)
+    for _ in range(8 * len(rows)):
+        if done.all():
+            break
+        y = pose[:, 1] - step
+        j = row(y)
+        wobble = (amp * np.sin(freq * y[:, None] + phase)).sum(1)
+        keep = np.minimum(tolerance + clearance[lane, j], TOLERANCE_RANGE)
+        ahead = np.minimum(j[:, None] + np.arange(LOOK_AHEAD), len(rows) - 1)
+        dx = estimate[lane[:, None], ahead].min(1) - keep - wobble - pose[:, 0]
+        travel = np.arcsin(np.clip(dx / step, -np.sin(MAX_TRAVEL), np.sin(MAX_TRAVEL)))
+        moved = kinematics.step(pose, np.stack([np.zeros(b), travel], 1), step)
+        pose = np.where(done[:, None], pose, moved)
+        history.append(pose.copy())
+        hit = ~done & shapely.intersects(shapely.points(pose[:, :2]), cores)
+        for k in np.nonzero(hit)[0]:
+            found[owner[k]].append(pose[k, :2].copy())
+            near = slice(max(j[k] - LEARN_ROWS, 0), j[k] + LEARN_ROWS + 1)
+            estimate[k, near] = np.minimum(estimate[k, near], pose[k, 0])
+            back = history[0][k].copy()
+            pose[k] = back
+            start = row(back[1:2])[0]
+            span = clearance[k, start : start + len(profile)]
+            span += profile[: len(span)]
+        contacts += hit
+        done |= (pose[:, 1] <= board) | (contacts >= MAX_CONTACTS)
+    return [np.asarray(f, np.float64).reshape(-1, 2) for f in found]
