@@ -6,13 +6,14 @@ in the closed loop's contacts (geometric env, 50 + 50 cores, every method) 1–8
 lowest fifth of the core's height against 32% of the touchable points, and 30–70% in the top
 fifth. A knife follows an estimate of the core at some tolerance and meets the true core where
 the estimate under-covers it, so the paths here do the same: each follows the front of another
-core of the pool (a stand-in for a wrong estimate) at a random tolerance, clear of what that
-front holds in the next 1 cm below the knife, plus a smooth random
-offset, from the knife's start pose down to the board with the real kinematics (one
-`step_length` per move, travel angle limited). A move whose end pose puts the tip in or on the
-core is a contact, the paper's rule; the knife then retracts `RETRACT_STEPS` moves along its path
-and, as in the closed loop, the path's clearance rises by τ+ over the R_dis moves from there and
-decays after, and its estimate learns the contact: its front near that height moves to it.
+core of the pool (a stand-in for a wrong estimate) at a random tolerance plus a smooth random
+offset, clear of what that front holds in the next 1 cm below the knife, from the knife's start
+pose down to the board with the real kinematics (one `step_length` per move, travel angle
+limited). A move whose end pose puts the tip in or on the core is a contact, the paper's rule.
+Then, with the closed loop's defaults (`LoopConfig`): the knife retracts R_dis moves along its
+path, the path's clearance rises by the loop's tolerance raise from there, its estimate learns
+the contact (its front near that height moves to it), and the cut ends at the collision that
+would end an episode.
 """
 
 from __future__ import annotations
@@ -24,15 +25,13 @@ import shapely
 
 from ninja_cli import kinematics
 from ninja_cli.config import SceneConfig
-from ninja_cli.images import TOLERANCE_RANGE
+from ninja_cli.evaluation.closed_loop import LoopConfig, tolerance_raise
 
+LOOP = LoopConfig()  # the retraction, tolerance raise and collision limit the cuts follow
 PATHS_PER_CORE = 16
-RETRACT_STEPS = 8  # the closed loop's R_dis
-BUMP = 0.005  # its τ+
-DECAY_STEPS = 5  # its decay_steps
 LOOK_AHEAD = 10  # rows (half steps, 1 cm): a path keeps clear of the estimate this far below it
 LEARN_ROWS = 3  # rows (half steps) either side of a contact the next estimate moves its front to it
-MAX_CONTACTS = 11  # an episode ends at its 11th collision
+MAX_CONTACTS = LOOP.max_collisions + 1  # an episode ends at the collision after its limit
 MAX_TRAVEL = 1.0  # rad: the steepest sideways travel a path takes
 WOBBLE = 0.01  # scene units: amplitude bound of a path's smooth offset
 
@@ -54,13 +53,6 @@ def fronts(contours: list[np.ndarray], rows: np.ndarray, scene: SceneConfig) -> 
     return out
 
 
-def raise_profile() -> np.ndarray:
-    """Clearance added per row (rows are half a step apart) from where a retraction ends: the
-    closed loop's R_dis moves at τ+, then its linear decay."""
-    decay = BUMP * (DECAY_STEPS - 1 - np.arange(DECAY_STEPS)) / DECAY_STEPS
-    return np.repeat(np.concatenate([np.full(RETRACT_STEPS, BUMP), decay]), 2)
-
-
 def rollout_contacts(
     contours: list[np.ndarray], scene: SceneConfig, rng: np.random.Generator, paths: int = PATHS_PER_CORE
 ) -> list[np.ndarray]:
@@ -74,11 +66,11 @@ def rollout_contacts(
     guide = (owner + rng.integers(1, max(n, 2), b)) % max(n, 1)
     estimate = fronts(contours, rows, scene)[guide]  # (b, rows): the front each path plans on
     clearance = np.zeros_like(estimate)
-    tolerance = TOLERANCE_RANGE * rng.uniform(0.0, 1.0, b) ** 2  # mostly small, as a loop starts at 0
+    tolerance = LOOP.max_tolerance * rng.uniform(0.0, 1.0, b) ** 2  # mostly small, as a loop starts at 0
     amp = rng.uniform(0.0, WOBBLE / 2, (b, 2))
     freq = rng.uniform(0.0, 2 * np.pi / (top - board), (b, 2))
     phase = rng.uniform(0.0, 2 * np.pi, (b, 2))
-    profile = raise_profile()
+    profile = np.repeat(tolerance_raise(LOOP), 2)  # per row: rows are half a step apart
     cores = np.array([shapely.Polygon(c) for c in contours], dtype=object)[owner]
     shapely.prepare(cores)
 
@@ -86,7 +78,7 @@ def rollout_contacts(
         return np.clip(np.round((top - y) / (step / 2)).astype(int), 0, len(rows) - 1)
 
     pose = np.tile(kinematics.start_pose(scene), (b, 1))  # the blade stays vertical
-    history = collections.deque([pose.copy()], maxlen=RETRACT_STEPS + 1)
+    history = collections.deque([pose.copy()], maxlen=LOOP.retract_steps + 1)
     contacts = np.zeros(b, int)
     done = np.zeros(b, bool)
     found: list[list[np.ndarray]] = [[] for _ in range(n)]
@@ -97,7 +89,7 @@ def rollout_contacts(
         y = pose[:, 1] - step
         j = row(y)
         wobble = (amp * np.sin(freq * y[:, None] + phase)).sum(1)
-        keep = np.minimum(tolerance + clearance[lane, j], TOLERANCE_RANGE)
+        keep = np.minimum(tolerance + clearance[lane, j], LOOP.max_tolerance)
         ahead = np.minimum(j[:, None] + np.arange(LOOK_AHEAD), len(rows) - 1)
         dx = estimate[lane[:, None], ahead].min(1) - keep - wobble - pose[:, 0]
         travel = np.arcsin(np.clip(dx / step, -np.sin(MAX_TRAVEL), np.sin(MAX_TRAVEL)))
