@@ -115,8 +115,16 @@ def contact_params(contacts: str) -> dict:
         return {}
     from ninja_cli.learning import contact_rollouts as cr
 
-    rollout = {"share": ROLLOUT_SHARE, "paths": cr.PATHS_PER_CORE, "look_ahead_rows": cr.LOOK_AHEAD}
-    return {"contacts": {"source": contacts, **rollout, "wobble": cr.WOBBLE, "max_travel": cr.MAX_TRAVEL}}
+    return {
+        "contacts": {
+            "source": contacts,
+            "share": ROLLOUT_SHARE,
+            "paths": cr.PATHS_PER_CORE,
+            "look_ahead_rows": cr.LOOK_AHEAD,
+            "wobble": cr.WOBBLE,
+            "max_travel": cr.MAX_TRAVEL,
+        }
+    }
 
 
 def build_train_pool(

@@ -3,9 +3,9 @@
 Training samples are synthesized in memory: a core, k ∈ [0, 9] points drawn without
 replacement from the part of its contour a knife can touch (`images.touchable_points`) or from
 where rolled-out cuts met it (`contact_rollouts`), their collision map as input and the core mask
-as target. Metrics are measured on the core region
-(not on free space): IoU at the paper's S_thr, and how far the estimated front of the core is
-from the true one, row by row over the block's height, in millimetres.
+as target. Metrics are measured on the core region (not on free space): IoU at the paper's
+S_thr, and how far the estimated front of the core is from the true one, row by row over the
+block's height, in millimetres.
 """
 
 from __future__ import annotations
