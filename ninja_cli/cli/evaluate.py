@@ -16,8 +16,6 @@ from ninja_cli.compute.executors import Executor
 from ninja_cli.config import CORE_THRESHOLD, Precision, Preset
 from ninja_cli.errors import ConfigError
 
-ABLATE_CHOICES = ("threshold", "tolerance-increment", "retract-steps")
-
 
 def _loop(
     threshold: float | None,
@@ -117,6 +115,7 @@ def evaluate(
     Examples: roboninja evaluate --preset quick --workers 2 --report report/
               roboninja evaluate --env geometric,mpm --collision tip,blade --workers 2
     """
+    from stages import ablate as ablation
     from stages import evaluate as stage
 
     with user_errors():
@@ -137,7 +136,6 @@ def evaluate(
         loop = _loop(threshold, retract_steps, tolerance_increment, max_moves)
         settings = stage.RunSettings(executor, workers, ray_address, batch)
         store = open_store(data_dir)
-        from stages import ablate as ablation
 
         def request(each_env: str, rule: str, chosen: list[str]) -> stage.EvaluationRequest:
             return stage.EvaluationRequest(
@@ -155,8 +153,8 @@ def evaluate(
             )
 
         if ablate is not None:
-            if ablate not in ABLATE_CHOICES:
-                raise ConfigError(f"--ablate must be one of {', '.join(ABLATE_CHOICES)}, got {ablate!r}")
+            if ablate not in ablation.ABLATIONS:
+                raise ConfigError(f"--ablate must be one of {', '.join(ablation.ABLATIONS)}, got {ablate!r}")
             if len(envs) > 1 or len(rules) > 1:
                 raise ConfigError("--ablate sweeps one env and one collision rule at a time")
             with progress_bars() as on_step:
@@ -296,12 +294,13 @@ def _write_report(store, ref: str, folder: Path, workers: int) -> Path:
     from ninja_cli.report.ablation_plot import ablation_figure
     from ninja_cli.report.html_report import write_report
     from ninja_cli.report.plots import parent_cores
+    from stages.ablate import ABLATIONS
 
     ds = store.open(ref, expect_kind="evaluation")
     cores = parent_cores(ds)
     assert cores is not None  # its cores were just read
     # the ablation figures of this env made so far (`--ablate`) join the report
-    figures = (ablation_figure(store.root / "tables", p, ds.attrs["env"]) for p in ABLATE_CHOICES)
+    figures = (ablation_figure(store.root / "tables", p, ds.attrs["env"]) for p in ABLATIONS)
     ablations = sorted(f for f in figures if f.is_file())
     with progress_bars() as on_step:
         return write_report(
