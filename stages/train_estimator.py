@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ninja_cli.config import CoresConfig, ImageConfig
+from ninja_cli.config import CoresConfig, ImageConfig, to_params
 from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.models import write_weights
 from ninja_cli.errors import NinjaError
@@ -123,6 +123,7 @@ def contact_params(contacts: str) -> dict:
             "look_ahead_rows": cr.LOOK_AHEAD,
             "wobble": cr.WOBBLE,
             "max_travel": cr.MAX_TRAVEL,
+            "loop": to_params(cr.LOOP),  # the retraction, tolerance raise and collision limit
         }
     }
 
