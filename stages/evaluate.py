@@ -10,7 +10,6 @@ with fewer or more methods, only does what is missing.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,9 +37,9 @@ from ninja_cli.store import Store, writer
 from ninja_cli.store.commit import DatasetWriter
 from ninja_cli.store.runs import RunDir
 from ninja_cli.store.store import find_matching
+from stages import Progress
 
 ENVS = ("geometric", "mpm")
-Progress = Callable[..., None]  # (label, done, total, info="")
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,7 @@ from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.generate import generate_cores
 from ninja_cli.geometry.mesh import export_stl
 from ninja_cli.store import Store, writer
-
-Progress = Callable[[str, int, int], None]
+from stages import Progress
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,8 +26,7 @@ from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.attrs import json_safe
 from ninja_cli.store.runs import RunDir
 from ninja_cli.trajopt import TrajOptConfig, run_job
-
-Progress = Callable[..., None]  # (label, done, total, info="")
+from stages import Progress
 
 
 @dataclass(frozen=True)

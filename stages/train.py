@@ -15,7 +15,6 @@ sequentially the second core idled for the whole RL stage, a third of `roboninja
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,9 +26,7 @@ from ninja_cli.config import Precision, Preset
 from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.datasets.models import check_same_resolution, image_of
-from stages import augment_tolerance, optimize_demos, train_estimator, train_policy, train_rl
-
-Progress = Callable[..., None]
+from stages import Progress, augment_tolerance, optimize_demos, train_estimator, train_policy, train_rl
 
 
 @dataclass(frozen=True)

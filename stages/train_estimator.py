@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -40,9 +39,9 @@ from ninja_cli.learning.settings import EstimatorSettings
 from ninja_cli.store import Store, writer
 from ninja_cli.store.runs import RunDir
 from ninja_cli.store.store import find_matching
+from stages import Progress
 
 STAGE = "train-estimator"
-Progress = Callable[..., None]
 
 
 ROLLOUT_SHARE = 0.5  # with contacts="rollout", the share of samples whose points are rolled out

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -30,9 +29,9 @@ from ninja_cli.store import Store, writer
 from ninja_cli.store.refs import Ref
 from ninja_cli.store.runs import RunDir
 from ninja_cli.store.store import find_matching
+from stages import Progress
 
 STAGE = "train-policy"
-Progress = Callable[..., None]
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -39,6 +39,7 @@ from ninja_cli.learning.rl.networks import SACNetConfig, architecture, policy_kw
 from ninja_cli.learning.settings import RLSettings
 from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.store import find_matching
+from stages import Progress
 
 STAGE = "train-policy"
 KIND = "rl"
@@ -48,7 +49,6 @@ LOSS_CHUNKS = 100  # points of the stored critic-loss curve
 # and 300–980 ms on two, and batch-2 closed-loop inference was ~10× slower on two; so the stage
 # runs on one thread.
 CPU_THREADS = 1
-Progress = Callable[..., None]
 
 
 def with_seed(settings: RLSettings, seed: int | None) -> RLSettings:
