@@ -34,16 +34,16 @@ class AugmentSummary:
 
 def resolve_inputs(store: Store, demos_ref: str, cores_ref: str | None) -> tuple[Dataset, CoreSet]:
     """The demos and the cores they were optimized on; refuse cores that are not theirs."""
-    demos = store.open(demos_ref, expect_kind="demos")
+    demos = store.open(demos_ref, expect_kind="demos", verify=True)
     parent = next((p for p in demos.attrs["parents"] if p["kind"] == "cores"), None)
     if parent is None:
         raise NinjaError(
             f"{demos.ref} records no cores parent; regenerate it with `roboninja optimize-demos`"
         )
     if cores_ref is None:
-        cores = store.open(Ref("cores", version=parent["version"]))
+        cores = store.open(Ref("cores", version=parent["version"]), verify=True)
     else:
-        cores = store.open(cores_ref, expect_kind="cores")
+        cores = store.open(cores_ref, expect_kind="cores", verify=True)
     if cores.content_hash != parent["hash"]:
         raise NinjaError(
             f"{demos.ref} was optimized on cores@v{parent['version']} ({parent['hash'][:12]}), "

@@ -156,7 +156,7 @@ def select_contours(
     core 0; without cores one unknown core (index -1, no contour), as a real board holds."""
     if cores_ref is None:
         return None, [-1], [None]
-    cores = CoreSet(store.open(cores_ref, expect_kind="cores"))
+    cores = CoreSet(store.open(cores_ref, expect_kind="cores", verify=True))
     if split:
         chosen = cores.indices(split=split)
         if not chosen:

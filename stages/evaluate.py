@@ -163,7 +163,7 @@ def run(
         request.loop,
         request.collision,
     )
-    cores_ds = store.open(request.cores, expect_kind="cores")
+    cores_ds = store.open(request.cores, expect_kind="cores", verify=True)
     cores = CoreSet(cores_ds)
     per_split = select_cores(cores, splits, request.limit)
     models = resolve_models(store, methods, request.estimator, request.policy, cores.image)

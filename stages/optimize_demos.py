@@ -220,7 +220,7 @@ def run(
 ) -> list[DemosSummary]:
     """One demos version per energy weight, in the order given. `eval_sim`: where the final
     paths' energy and physical cut are measured (default: the optimization's simulator)."""
-    cores = CoreSet(store.open(cores_ref, expect_kind="cores"))
+    cores = CoreSet(store.open(cores_ref, expect_kind="cores", verify=True))
     scene = cores.scene
     weights = energy_weights or [traj.energy_weight]
     if any(not np.isfinite(w) or w < 0 for w in weights):

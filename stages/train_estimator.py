@@ -172,7 +172,7 @@ def run(
     t0 = time.perf_counter()
     requested = settings.train.precision
     settings = dataclasses.replace(settings, train=resolved(settings.train, device))
-    cores_ds = store.open(cores_ref, expect_kind="cores")
+    cores_ds = store.open(cores_ref, expect_kind="cores", verify=True)
     cores = CoreSet(cores_ds)
     cores.train_indices()  # a user error, before any work, for sets without one
     image: ImageConfig = cores.image

@@ -56,13 +56,13 @@ def run(
     t0 = time.perf_counter()
     requested = settings.train.precision
     settings = dataclasses.replace(settings, train=resolved(settings.train, device))
-    data_ds = store.open(data_ref, expect_kind="policy-data")
+    data_ds = store.open(data_ref, expect_kind="policy-data", verify=True)
     parent = next((p for p in data_ds.attrs["parents"] if p["kind"] == "cores"), None)
     if parent is None:
         raise NinjaError(
             f"{data_ds.ref} records no cores parent; regenerate it with `roboninja augment-tolerance`"
         )
-    cores_ds = store.open(Ref("cores", version=parent["version"]))
+    cores_ds = store.open(Ref("cores", version=parent["version"]), verify=True)
     if cores_ds.content_hash != parent["hash"]:
         raise NinjaError(f"{cores_ds.ref} changed since {data_ds.ref} was made from it")
     cores = CoreSet(cores_ds)

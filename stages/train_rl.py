@@ -173,7 +173,7 @@ def run(
     """`precision`: the estimator's inference inside the training env (SAC's networks are float32)."""
     t0 = time.perf_counter()
     requested, used = precision, resolve(precision, "cpu")
-    cores_ds = store.open(cores_ref, expect_kind="cores")
+    cores_ds = store.open(cores_ref, expect_kind="cores", verify=True)
     est_ds = store.open(estimator_ref, expect_kind="estimator")
     cores = CoreSet(cores_ds)
     image: ImageConfig = cores.image

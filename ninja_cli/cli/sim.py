@@ -46,7 +46,7 @@ def _contour(core: str, index: int, data_dir: Path | None) -> np.ndarray | None:
         return None
     from ninja_cli.datasets.coreset import CoreSet
 
-    cores = CoreSet(open_store(data_dir).open(core, expect_kind="cores"))
+    cores = CoreSet(open_store(data_dir).open(core, expect_kind="cores", verify=True))
     if not 0 <= index < len(cores):
         raise RefError(f"{cores.dataset.ref} has {len(cores)} cores; --index {index} is out of range")
     return cores.contour(index)

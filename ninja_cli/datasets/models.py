@@ -20,10 +20,11 @@ from torch import nn
 
 from ninja_cli import __version__
 from ninja_cli.config import ImageConfig
-from ninja_cli.errors import InputFileError, NinjaError, SchemaError
+from ninja_cli.errors import CorruptDataError, InputFileError, NinjaError, SchemaError
 from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
 from ninja_cli.learning.nets.unet import UNet, UNetConfig
 from ninja_cli.store.commit import DatasetWriter
+from ninja_cli.store.hashing import values_digest
 from ninja_cli.store.store import Dataset
 
 ARCHITECTURES: dict[str, tuple[type, type]] = {
@@ -89,20 +90,40 @@ def load_network(ds: Dataset) -> nn.Module:
         raise NinjaError(
             f"{ds.ref} is the RL baseline's SAC policy; it runs only as the rl method of `roboninja evaluate`"
         )
-    net = build(attrs["architecture"])
+    return _load_state(build(attrs["architecture"]), read_weights(ds), ds.ref)
+
+
+def read_weights(ds: Dataset) -> dict[str, np.ndarray]:
+    """Every weight tensor of a model version, each checked against its committed hash.
+
+    A network with one flipped byte still runs and gives wrong answers, so no model is used
+    unchecked; hashing what was read anyway costs ~1 ms per MB (docs/benchmarks.md)."""
+    manifest = ds.attrs["manifest"]
     state = {}
-    for name in attrs["tensors"]:
+    for name in ds.attrs["tensors"]:
+        path = f"weights/{name}"
+        see = f"see `roboninja data verify {ds.ref}`"
         try:
-            state[name] = ds.group[f"weights/{name}"][...]
+            array = ds.group[path]
         except KeyError:
-            raise SchemaError(f"{ds.ref}: missing array 'weights/{name}'") from None
-    return _load_state(net, state, ds.ref)
+            raise SchemaError(f"{ds.ref}: missing array '{path}'") from None
+        try:
+            values = array[...]
+        except Exception as e:  # zarr/numcodecs raise many types for undecodable chunks
+            raise CorruptDataError(
+                f"{ds.ref}: array '{path}' cannot be decoded ({type(e).__name__}); {see}"
+            ) from e
+        want = manifest.get(path, {}).get("sha256")
+        if values_digest(values, array.dtype, tuple(array.shape)) != want:
+            raise CorruptDataError(f"{ds.ref}: array '{path}' does not match its committed hash; {see}")
+        state[name] = values
+    return state
 
 
 def network_payload(ds: Dataset) -> dict[str, Any]:
     """A model version as plain data (architecture, arrays, image), for workers without the store."""
     attrs = ds.attrs
-    state = {name: ds.group[f"weights/{name}"][...] for name in attrs["tensors"]}
+    state = read_weights(ds)
     return {
         "ref": ds.ref,
         "hash": ds.content_hash,

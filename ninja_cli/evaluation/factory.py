@@ -63,6 +63,11 @@ def resolve_models(
     store: Store, methods: list[str], estimator_ref: str, policy_ref: str | None, image_of_cores
 ) -> Models:
     """Open every model the methods need; one-line errors for missing or mismatched ones."""
+    if policy_ref and "roboninja" not in methods:
+        raise NinjaError(
+            f"--policy {policy_ref} is the roboninja method's policy, and --methods has no roboninja "
+            "(the baselines take the newest policy of their kind)"
+        )
     estimator = store.open(estimator_ref, expect_kind="estimator")
     est_image = image_of(estimator.attrs)
     check_same_resolution(est_image, image_of_cores, estimator.ref, "the cores")
@@ -103,7 +108,7 @@ def resolve_models(
         cores = ancestor(store, demos, "cores")
         if cores is None:
             raise NinjaError(f"{demos.ref}: its cores version is gone from the store; nn needs their masks")
-        models.nn_cores, models.nn_demos = CoreSet(cores), DemoSet(demos)
+        models.nn_cores, models.nn_demos = CoreSet(store.verify(cores)), DemoSet(store.verify(demos))
         check_same_resolution(
             est_image, models.nn_cores.image, estimator.ref, f"the nn database ({cores.ref})"
         )

@@ -5,10 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import zarr
-
-from ninja_cli.errors import CorruptDataError, NinjaError
-from ninja_cli.store.hashing import array_digest, iter_arrays, manifest_hash
+from ninja_cli.errors import NinjaError
+from ninja_cli.store.hashing import iter_arrays, problems
 from ninja_cli.store.refs import Ref
 from ninja_cli.store.store import Dataset, Store
 
@@ -88,26 +86,8 @@ def verify_version(store: Store, kind: str, version: int) -> VerifyResult:
         ds = store.open(Ref(kind, version=version))
     except NinjaError as e:
         return VerifyResult(ref, False, [str(e)])
-    expected: dict[str, dict[str, Any]] = ds.attrs["manifest"]
-    found = dict(iter_arrays(ds.group))
-    problems = [f"array '{p}' is missing" for p in sorted(set(expected) - set(found))]
-    problems += [f"array '{p}' is not in the manifest" for p in sorted(set(found) - set(expected))]
-    for path in sorted(set(expected) & set(found)):
-        array: zarr.Array = found[path]
-        want = expected[path]
-        if list(array.shape) != want["shape"]:
-            problems.append(f"array '{path}' has shape {list(array.shape)}, committed {want['shape']}")
-            continue
-        try:
-            digest = array_digest(array, path)
-        except CorruptDataError as e:
-            problems.append(str(e))
-            continue
-        if digest != want["sha256"]:
-            problems.append(f"array '{path}' content differs from the committed hash")
-    if not problems and manifest_hash(expected) != ds.content_hash:
-        problems.append("the manifest does not match the content hash (attributes edited)")
-    return VerifyResult(ref, not problems, problems)
+    found = problems(ds.group, ds.content_hash)
+    return VerifyResult(ref, not found, found)
 
 
 def lineage(store: Store, dataset: Dataset, _seen: frozenset[str] = frozenset()) -> dict[str, Any]:

@@ -15,7 +15,8 @@ from typing import Any
 
 import zarr
 
-from ninja_cli.errors import RefError, SchemaError, StoreError
+from ninja_cli.errors import CorruptDataError, RefError, SchemaError, StoreError
+from ninja_cli.store.hashing import problems
 from ninja_cli.store.refs import KIND_RE, Ref, parse_ref
 from ninja_cli.store.schemas import validate_group
 
@@ -113,13 +114,29 @@ class Store:
         except (OSError, ValueError):
             return ""
 
-    def open(self, ref: Ref | str, *, expect_kind: str | None = None) -> Dataset:
-        """Open a committed version read-only, validating its schema."""
+    def open(self, ref: Ref | str, *, expect_kind: str | None = None, verify: bool = False) -> Dataset:
+        """Open a committed version read-only, validating its schema.
+
+        `verify` also decodes and hashes every array against the committed manifest, as `data
+        verify` does (about 0.1-0.2 s a quick-preset version): stages verify what they read, so a
+        flipped byte or a truncated chunk is one line, not a silent wrong result or a traceback."""
         kind, version = self.resolve(ref)
         if expect_kind is not None and kind != expect_kind:
             raise RefError(f"{ref}: is a '{kind}' dataset, this needs '{expect_kind}'")
         path = self.version_path(kind, version)
-        return Dataset(kind, version, path, open_version_group(path, kind, f"{kind}@v{version}"))
+        ds = Dataset(kind, version, path, open_version_group(path, kind, f"{kind}@v{version}"))
+        return self.verify(ds) if verify else ds
+
+    @staticmethod
+    def verify(ds: Dataset) -> Dataset:
+        """`ds` itself if every array matches its committed hash, else one CorruptDataError line."""
+        found = problems(ds.group, ds.content_hash)
+        if found:
+            more = f" (+{len(found) - 1} more)" if len(found) > 1 else ""
+            raise CorruptDataError(
+                f"{ds.ref} is corrupt: {found[0]}{more}; see `roboninja data verify {ds.ref}`"
+            )
+        return ds
 
     def newest(
         self,

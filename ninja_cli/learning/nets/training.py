@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ninja_cli.config import ImageConfig
-from ninja_cli.errors import ConfigError
+from ninja_cli.errors import ConfigError, InputFileError
 from ninja_cli.learning.nets.precision import Precision, resolve
 
 Inputs = torch.Tensor | tuple[torch.Tensor, ...]  # a network's positional inputs
@@ -112,6 +112,24 @@ def epoch_generator(seed: int, epoch: int, device: torch.device) -> torch.Genera
     return g
 
 
+def _unusable(checkpoint: Path, why: str) -> InputFileError:
+    return InputFileError(
+        f"cannot resume from {checkpoint}: {why}; rerun with --no-resume to start over (or delete the file)"
+    )
+
+
+def load_checkpoint(checkpoint: Path, device: torch.device) -> dict:
+    """A training checkpoint's tensors, or one line naming the file and `--no-resume`: a run
+    killed while the disk filled, or a copied half file, must not end in torch's traceback."""
+    try:
+        state = torch.load(checkpoint, map_location=device, weights_only=True)
+    except Exception as e:  # torch raises RuntimeError, EOFError, UnpicklingError, … for a bad file
+        raise _unusable(checkpoint, f"not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict):
+        raise _unusable(checkpoint, "not a training checkpoint")
+    return state
+
+
 def _save(path: Path, state: dict) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     torch.save(state, tmp)
@@ -139,11 +157,14 @@ def fit(
     history = History()
     start = 0
     if checkpoint is not None and checkpoint.is_file():
-        state = torch.load(checkpoint, map_location=device, weights_only=True)
-        net.load_state_dict(state["model"])
-        optim.load_state_dict(state["optim"])
-        start = int(state["epoch"])
-        history = History(**state["history"], resumed_from_epoch=start)
+        state = load_checkpoint(checkpoint, device)
+        try:
+            net.load_state_dict(state["model"])
+            optim.load_state_dict(state["optim"])
+            start = int(state["epoch"])
+            history = History(**state["history"], resumed_from_epoch=start)
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise _unusable(checkpoint, f"it does not fit this network ({type(e).__name__})") from None
     memory = torch.channels_last if config.channels_last else torch.contiguous_format
     for epoch in range(start, config.epochs):
         t0 = time.perf_counter()
