@@ -13,9 +13,11 @@ Examples:
 
 from __future__ import annotations
 
-from typing import Annotated
+import sys
+from typing import Annotated, Any
 
 import typer
+from rich.markup import escape
 from typer.core import TyperGroup
 
 from ninja_cli import __version__
@@ -30,7 +32,7 @@ from ninja_cli.cli import (
     train_estimator,
     train_policy,
 )
-from ninja_cli.cli.console import state
+from ninja_cli.cli.console import err, state
 from ninja_cli.cli.data import app as data_app
 from ninja_cli.cli.sensor import app as sensor_app
 from ninja_cli.cli.sim import app as sim_app
@@ -66,6 +68,25 @@ class _Commands(TyperGroup):
 
     def parse_args(self, ctx, args: list[str]) -> list[str]:
         return super().parse_args(ctx, _expand_multi_value_options(args))
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        """Usage errors (a bad choice, a value out of range) as one line, like every other error,
+        instead of click's six-line box."""
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except typer.TyperException as e:
+            if type(e).__name__ != "NoArgsIsHelpError":  # typer has printed the help already
+                ctx = getattr(e, "ctx", None)
+                hint = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+                message = e.format_message().replace("Value error, ", "")
+                err.print(f"[red]error:[/red] {escape(message)}{hint}", soft_wrap=True, highlight=False)
+            sys.exit(e.exit_code)
+        except typer.Abort:
+            err.print("Aborted.")
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
 
 
 app = typer.Typer(

@@ -8,7 +8,7 @@ import typer
 
 from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, user_errors
-from ninja_cli.cli.options import DataDir, JsonOut, PresetOpt, open_store, replace_checked
+from ninja_cli.cli.options import SEED_MAX, DataDir, JsonOut, PresetOpt, open_store, replace_checked
 from ninja_cli.config import Preset
 
 
@@ -29,7 +29,7 @@ def augment_tolerance(
             help="Draw paths from the optimizer's last N iterations. Default: the preset's (quick 10, paper 50)."
         ),
     ] = None,
-    seed: Annotated[int, typer.Option(help="Random seed; same seed, same tuples.")] = 0,
+    seed: Annotated[int, typer.Option(help="Random seed; same seed, same tuples.", min=0, max=SEED_MAX)] = 0,
     non_adaptive: Annotated[
         bool,
         typer.Option(

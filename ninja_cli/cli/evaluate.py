@@ -11,7 +11,14 @@ from rich.table import Table
 
 from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
-from ninja_cli.cli.options import DataDir, JsonOut, PrecisionOpt, open_store, replace_checked
+from ninja_cli.cli.options import (
+    DataDir,
+    JsonOut,
+    PrecisionOpt,
+    check_output_folder,
+    open_store,
+    replace_checked,
+)
 from ninja_cli.compute.executors import Executor
 from ninja_cli.config import CORE_THRESHOLD, Precision, Preset
 from ninja_cli.errors import ConfigError
@@ -119,6 +126,7 @@ def evaluate(
     from stages import evaluate as stage
 
     with user_errors():
+        check_output_folder(report, "--report")
         if workers < 1:
             raise ConfigError("--workers must be at least 1")
         if batch is not None and batch < 1:

@@ -10,7 +10,7 @@ from rich.table import Table
 
 from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
-from ninja_cli.cli.options import DataDir, JsonOut, open_store, replace_checked
+from ninja_cli.cli.options import SEED_MAX, DataDir, JsonOut, open_store, replace_checked
 from ninja_cli.config import Preset, SceneConfig
 
 
@@ -41,7 +41,9 @@ def gen_cores(
     n_ood: Annotated[
         int | None, typer.Option(help="OOD cores, spread over 5 categories. Default: the preset's.")
     ] = None,
-    seed: Annotated[int | None, typer.Option(help="Random seed; same seed, same cores.")] = None,
+    seed: Annotated[
+        int | None, typer.Option(help="Random seed; same seed, same cores.", min=0, max=SEED_MAX)
+    ] = None,
     resolution: Annotated[int | None, typer.Option(help="Mask/SDF image size in pixels.")] = None,
     contour_samples: Annotated[
         int | None, typer.Option(help="Points along spline and ellipse contours.")

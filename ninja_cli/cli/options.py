@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, TypeVar
 
@@ -49,6 +50,8 @@ def replace_checked(config: C, **changes: object) -> C:
         raise ConfigError(str(e)) from None
 
 
+SEED_MAX = 2**32 - 1  # numpy's and gymnasium's seeds are unsigned 32-bit
+
 PresetOpt = Annotated[Preset, typer.Option(help="tiny (tests), quick (laptop, minutes), paper (GPU scale).")]
 
 DeviceOpt = Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")]
@@ -66,6 +69,20 @@ TensorboardOpt = Annotated[
     Path | None,
     typer.Option(help="Also write TensorBoard event files of the loss curves here (local only)."),
 ]
+
+
+def check_output_folder(path: Path | None, option: str) -> None:
+    """Refuse a folder option that could not be written, before the work that ends by writing it
+    (an evaluation's report was refused only after the whole evaluation ran)."""
+    if path is None:
+        return
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{option} {path}: exists and is not a folder")
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir():
+        raise ConfigError(f"{option} {path}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option} {path}: {existing} is not writable")
 
 
 def checked(make):

@@ -16,6 +16,7 @@ from ninja_cli.cli.options import (
     PrecisionOpt,
     PresetOpt,
     TensorboardOpt,
+    check_output_folder,
     open_store,
 )
 from ninja_cli.compute.executors import Executor
@@ -61,6 +62,7 @@ def train(
     from stages import train as stage
 
     with user_errors():
+        check_output_folder(tensorboard, "--tensorboard")
         if workers < 1:
             raise ConfigError("--workers must be at least 1")
         batch = presets.optimize(preset).batch

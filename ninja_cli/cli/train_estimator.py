@@ -18,6 +18,7 @@ from ninja_cli.cli.options import (
     PresetOpt,
     ResumeOpt,
     TensorboardOpt,
+    check_output_folder,
     checked,
     open_store,
 )
@@ -71,6 +72,7 @@ def train_estimator(
     from stages import train_estimator as stage
 
     with user_errors():
+        check_output_folder(tensorboard, "--tensorboard")
         settings = checked(
             lambda: stage.with_overrides(
                 presets.estimator(preset), epochs, extra_cores, precision, shapes, core_weight, contacts

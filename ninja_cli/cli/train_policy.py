@@ -11,6 +11,7 @@ from rich.table import Table
 from ninja_cli import presets
 from ninja_cli.cli.console import emit_json, out, progress_bars, user_errors
 from ninja_cli.cli.options import (
+    SEED_MAX,
     DataDir,
     DeviceOpt,
     EpochsOpt,
@@ -19,6 +20,7 @@ from ninja_cli.cli.options import (
     PresetOpt,
     ResumeOpt,
     TensorboardOpt,
+    check_output_folder,
     checked,
     open_store,
 )
@@ -67,7 +69,9 @@ def train_policy(
         typer.Option(
             help="Random seed. adaptive / non_adaptive: initial weights and batch order (train one"
             " policy per seed to measure their spread). --kind rl: the first seed (paper: 3 seeds"
-            " from it, the best kept). Default: 0."
+            " from it, the best kept). Default: 0.",
+            min=0,
+            max=SEED_MAX,
         ),
     ] = None,
     preset: PresetOpt = Preset.quick,
@@ -90,6 +94,7 @@ def train_policy(
     from ninja_cli.learning.nets.training import resolve_device
 
     with user_errors():
+        check_output_folder(tensorboard, "--tensorboard")
         if kind is PolicyKind.rl:
             given = [
                 name

@@ -33,6 +33,9 @@ OUTCOMES = ("complete", "collisions", "energy", "step_cap")
 EstimateFn = Callable[[list[np.ndarray], float], np.ndarray]  # contact lists, S_thr → masks (B, R, R)
 
 
+MAX_MOVES = 10_000  # 33x the original's cap: beyond it an episode is a hang, not a cut
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """The executor's parameters; defaults are the paper's (§V-A) and the original's limits."""
@@ -48,8 +51,13 @@ class LoopConfig:
 
     def __post_init__(self) -> None:
         check_core_threshold(self.threshold)
-        if self.retract_steps < 0 or self.decay_steps < 0 or self.max_moves < 1:
-            raise ValueError("retract_steps and decay_steps must be ≥ 0, max_moves ≥ 1")
+        if not 1 <= self.max_moves <= MAX_MOVES:
+            raise ValueError(f"max_moves must be in [1, {MAX_MOVES}], got {self.max_moves}")
+        for name in ("retract_steps", "decay_steps"):  # a retraction undoes moves already made
+            if not 0 <= getattr(self, name) <= self.max_moves:
+                raise ValueError(
+                    f"{name} must be in [0, max_moves = {self.max_moves}], got {getattr(self, name)}"
+                )
         if not 0.0 <= self.tolerance_increment <= self.max_tolerance:
             raise ValueError(f"tolerance_increment must be in [0, {self.max_tolerance}]")
 

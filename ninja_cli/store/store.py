@@ -56,6 +56,10 @@ class Store:
         self.root = Path(root)
 
     def require_exists(self) -> None:
+        if self.root.exists() and not self.root.is_dir():
+            raise StoreError(
+                f"data directory {self.root} is a file, not a folder (set --data-dir or ROBONINJA_DATA)"
+            )
         if not self.root.is_dir():
             raise StoreError(f"data directory {self.root} does not exist (set --data-dir or ROBONINJA_DATA)")
 
