@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ninja_cli import images
 from ninja_cli.config import CoresConfig, ImageConfig, to_params
 from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.models import write_weights
@@ -32,7 +33,7 @@ from ninja_cli.geometry.raster import MASK_RULE
 from ninja_cli.geometry.shapes import BROAD_FAMILY, IN_DISTRIBUTION, make_shape
 from ninja_cli.learning import estimation
 from ninja_cli.learning.nets.precision import Precision, described
-from ninja_cli.learning.nets.tensorboard import epoch_log
+from ninja_cli.learning.nets.tensorboard import training_log
 from ninja_cli.learning.nets.training import fit, resolved
 from ninja_cli.learning.nets.unet import UNet, UNetConfig
 from ninja_cli.learning.settings import EstimatorSettings
@@ -145,6 +146,30 @@ def split_pool(cores: CoreSet, split: str) -> estimation.CorePool | None:
     return estimation.build_pool([cores.contour(i) for i in idx], cores.image, cores.scene, METRICS_SEED)
 
 
+VALIDATION_BATCH = 64  # samples of the eval cores, drawn once: the logged curve's validation set
+
+
+def validation_batch(cores: CoreSet, rollout_share: float) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """A fixed batch of the eval cores (as training draws them), for the logged validation
+    curve; its own generator, so the training batches and weights stay what they were."""
+    pool = split_pool(cores, "eval")
+    if pool is None:
+        return None
+    make = estimation.batch_maker(pool, cores.image, rollout_share)
+    return make(torch.Generator().manual_seed(METRICS_SEED), VALIDATION_BATCH)
+
+
+def validation_scores(
+    net: torch.nn.Module, batch: tuple[torch.Tensor, torch.Tensor], core_weight: float, device: torch.device
+) -> tuple[float, float]:
+    """(weighted BCE, mean IoU of the S_thr mask) of `net` on a validation batch, float32."""
+    maps, masks = (t.to(device) for t in batch)
+    logits = net(maps).float()
+    loss = float(estimation.bce_loss(logits, masks, core_weight))
+    pred = images.core_from_probability(torch.sigmoid(logits)[:, 0].cpu().numpy())
+    return loss, float(estimation.iou(pred, masks[:, 0].cpu().numpy() > 0.5).mean())
+
+
 def measure(estimator: estimation.Estimator, cores: CoreSet, prior: torch.Tensor) -> dict:
     """The --json metrics: eval and OOD at k ∈ {0, 3, 5, 9}, and the prior's on the same cores,
     from touchable contour points; under "rollout" the same from rolled-out contacts."""
@@ -200,12 +225,20 @@ def run(
     if not resume:
         checkpoint.unlink(missing_ok=True)
 
+    validation = validation_batch(cores, ROLLOUT_SHARE if rollout else 0.0) if tensorboard else None
+    scores: dict[str, float] = {}
+
+    def validate(n: torch.nn.Module) -> float:
+        assert validation is not None
+        loss, scores["iou/val"] = validation_scores(n, validation, settings.core_weight, device)
+        return loss
+
     def epoch_done(epoch: int, epochs: int, losses: dict) -> None:
-        log(epoch, losses)
+        log.epoch(epoch, {f"loss/{k}": v for k, v in losses.items()} | scores)
         if on_step:
             on_step("estimator epochs", epoch, epochs, f"loss {losses['train']:.4f}")
 
-    with epoch_log(tensorboard, f"{STAGE}-{run_dir.run_id}") as log:
+    with training_log(tensorboard, f"{STAGE}-{run_dir.run_id}") as log:
         history = fit(
             net,
             settings.train,
@@ -213,12 +246,14 @@ def run(
             functools.partial(estimation.bce_loss, core_weight=settings.core_weight),
             device=device,
             checkpoint=checkpoint,
+            validate=validate if validation is not None else None,
             on_epoch=epoch_done,
             on_step=(lambda done, total: on_step("estimator steps", done, total)) if on_step else None,
         )
-    estimator = estimation.Estimator(net, image, device, settings.train.precision)
-    prior = pool.masks.mean(0)
-    metrics = measure(estimator, cores, prior)
+        estimator = estimation.Estimator(net, image, device, settings.train.precision)
+        prior = pool.masks.mean(0)
+        metrics = measure(estimator, cores, prior)
+        log.hparams(params, metrics)
     with writer(store, "estimator", stage=STAGE, params=params, parents=[cores_ds]) as w:
         write_weights(w, net.cpu())
         w.array("history/train_loss", np.asarray(history.train_loss, np.float64))
@@ -232,6 +267,7 @@ def run(
             shapes=settings.shapes,
             train_seconds=float(np.sum(history.seconds)),
             resumed_from_epoch=history.resumed_from_epoch,
+            run={"id": run_dir.run_id, "tensorboard": str(log.folder) if log.folder else None},
         )
     assert w.dataset is not None
     run_dir.remove()

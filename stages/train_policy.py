@@ -22,7 +22,7 @@ from ninja_cli.geometry.raster import MASK_RULE
 from ninja_cli.learning import policy_learning
 from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
 from ninja_cli.learning.nets.precision import Precision, described
-from ninja_cli.learning.nets.tensorboard import epoch_log
+from ninja_cli.learning.nets.tensorboard import training_log
 from ninja_cli.learning.nets.training import fit, resolved
 from ninja_cli.learning.settings import PolicySettings
 from ninja_cli.store import Store, writer
@@ -88,7 +88,7 @@ def run(
         checkpoint.unlink(missing_ok=True)
 
     def epoch_done(epoch: int, epochs: int, losses: dict) -> None:
-        log(epoch, losses)
+        log.epoch(epoch, {f"loss/{k}": v for k, v in losses.items()})
         if on_step:
             info = f"loss {losses['train']:.4f}" + (f" val {losses['val']:.4f}" if "val" in losses else "")
             on_step(f"{kind} policy epochs", epoch, epochs, info)
@@ -99,7 +99,7 @@ def run(
             n, data, val_rows, image, cores.scene, device, precision=precision
         )
 
-    with epoch_log(tensorboard, f"{STAGE}-{run_dir.run_id}") as log:
+    with training_log(tensorboard, f"{STAGE}-{run_dir.run_id}") as log:
         history = fit(
             net,
             settings.train,
@@ -111,12 +111,13 @@ def run(
             on_epoch=epoch_done,
             on_step=(lambda done, total: on_step(f"{kind} policy steps", done, total)) if on_step else None,
         )
-    policy = policy_learning.CuttingPolicy(net, image, cores.scene, device, settings.train.precision)
-    validation = {
-        split: policy_learning.validate(policy, cores, cores.indices(split), cores.scene)
-        for split in ("eval", "ood")
-        if cores.indices(split)
-    }
+        policy = policy_learning.CuttingPolicy(net, image, cores.scene, device, settings.train.precision)
+        validation = {
+            split: policy_learning.validate(policy, cores, cores.indices(split), cores.scene)
+            for split in ("eval", "ood")
+            if cores.indices(split)
+        }
+        log.hparams({"kind": kind, **params}, validation)
     with writer(store, "policy", stage=STAGE, params=params, parents=[data_ds]) as w:
         write_weights(w, net.cpu())
         w.array("history/train_loss", np.asarray(history.train_loss, np.float64))
@@ -130,6 +131,7 @@ def run(
             validation=validation,
             train_seconds=float(np.sum(history.seconds)),
             resumed_from_epoch=history.resumed_from_epoch,
+            run={"id": run_dir.run_id, "tensorboard": str(log.folder) if log.folder else None},
         )
     assert w.dataset is not None
     run_dir.remove()

@@ -7,15 +7,25 @@ best): each seed's deterministic policy runs under the evaluation's own executor
 the highest mean cut mass is kept. The version stores `SACPolicy.state_dict()` as one array
 per tensor (never SB3's cloudpickled zip) and, as `history/train_loss`, SAC's critic loss in
 100 chunks of training. A version with the same parents and parameters is reused.
+
+A killed run resumes: each seed saves, six times over its steps, everything SAC learns from
+(networks, the three Adam states, the entropy coefficient, the replay buffer, the step count)
+as plain tensors in the store's `.runs/` (`--no-resume` starts over), and a finished seed keeps
+its policy there until the version is committed. A resumed seed starts a fresh episode where the
+kill cut one short, so it is not bit-identical to an uninterrupted run; each seed's
+`resumed_at_step` in `training.per_seed` records where it went on. With `--tensorboard DIR` SB3 writes its own curves
+(`train/critic_loss`, `rollout/ep_rew_mean`, …) and the stage the hyper-parameters and scores.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,11 +43,14 @@ from ninja_cli.evaluation.episode_metrics import episode_metrics
 from ninja_cli.evaluation.methods.rl import RLMethod
 from ninja_cli.learning.estimation import Estimator
 from ninja_cli.learning.nets.precision import Precision, described, resolve
+from ninja_cli.learning.nets.tensorboard import training_log
+from ninja_cli.learning.nets.training import load_checkpoint, save_checkpoint
 from ninja_cli.learning.rl.energy import EnergyModel
 from ninja_cli.learning.rl.gym_env import CuttingEnv
 from ninja_cli.learning.rl.networks import SACNetConfig, architecture, policy_kwargs, resolution_for
 from ninja_cli.learning.settings import RLSettings
 from ninja_cli.store import Dataset, Store, writer
+from ninja_cli.store.runs import RunDir
 from ninja_cli.store.store import find_matching
 from stages import Progress
 
@@ -49,6 +62,8 @@ LOSS_CHUNKS = 100  # points of the stored critic-loss curve
 # and 300–980 ms on two, and batch-2 closed-loop inference was ~10× slower on two; so the stage
 # runs on one thread.
 CPU_THREADS = 1
+CHECKPOINTS = 6  # per seed: a kill loses at most a sixth of a seed's steps
+BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
 def with_seed(settings: RLSettings, seed: int | None) -> RLSettings:
@@ -88,13 +103,44 @@ def closed_loop_scores(
 class _Record(BaseCallback):
     """Progress, per-episode outcomes and the critic loss in chunks, read from SB3 as it trains."""
 
-    def __init__(self, total: int, label: str, on_step: Progress | None) -> None:
+    def __init__(
+        self, total: int, label: str, on_step: Progress | None, checkpoint: Path | None = None
+    ) -> None:
         super().__init__()
         self.total, self.label, self.progress = total, label, on_step
         self.chunk = max(1, total // LOSS_CHUNKS)
         self.losses: list[float] = []
         self.chunk_losses: list[float] = []
         self.episodes: list[dict[str, Any]] = []
+        self.checkpoint, self.every = checkpoint, max(1, total // CHECKPOINTS)
+        self.next_save = self.every
+        self.seconds_before, self.t0 = 0.0, time.perf_counter()
+        self.resumed_at: int | None = None
+
+    def state(self) -> dict[str, Any]:
+        """What the record has gathered so far, as JSON, for a checkpoint."""
+        return {
+            "losses": self.losses,
+            "chunk_losses": self.chunk_losses,
+            "episodes": self.episodes,
+            "seconds": self.seconds(),
+        }
+
+    def restore(self, state: dict[str, Any], at: int) -> None:
+        self.losses, self.chunk_losses = state["losses"], state["chunk_losses"]
+        self.episodes, self.seconds_before, self.resumed_at = state["episodes"], state["seconds"], at
+        self.next_save = (at // self.every + 1) * self.every
+        self.t0 = time.perf_counter()
+
+    def seconds(self) -> float:
+        return self.seconds_before + time.perf_counter() - self.t0
+
+    def _on_rollout_end(self) -> None:
+        """After a step is stored and before its gradient step: a consistent point to save."""
+        done = self.num_timesteps
+        if self.checkpoint is not None and self.next_save <= done < self.total:
+            save_sac(self.model, self.checkpoint, self.state())
+            self.next_save = (done // self.every + 1) * self.every
 
     def _on_step(self) -> bool:
         for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
@@ -130,6 +176,46 @@ class _Record(BaseCallback):
         }
 
 
+def save_sac(model: SAC, path: Path, record: dict[str, Any]) -> None:
+    """Everything SAC goes on learning from, as plain tensors (no pickled objects)."""
+    buffer = model.replay_buffer
+    assert buffer is not None
+    filled = buffer.buffer_size if buffer.full else buffer.pos
+    state = {
+        "num_timesteps": model.num_timesteps,
+        "n_updates": model._n_updates,
+        "episode_num": model._episode_num,
+        "policy": model.policy.state_dict(),
+        "actor_optimizer": model.actor.optimizer.state_dict(),
+        "critic_optimizer": model.critic.optimizer.state_dict(),
+        "log_ent_coef": model.log_ent_coef.detach().clone(),
+        "ent_coef_optimizer": model.ent_coef_optimizer.state_dict(),
+        "buffer": {name: torch.from_numpy(getattr(buffer, name)[:filled].copy()) for name in BUFFER_ARRAYS},
+        "buffer_pos": buffer.pos,
+        "buffer_full": buffer.full,
+        "record": json.dumps(record),
+    }
+    save_checkpoint(path, state)
+
+
+def restore_sac(model: SAC, state: dict[str, Any]) -> None:
+    """The inverse of `save_sac` on a freshly built model of the same settings."""
+    model.policy.load_state_dict(state["policy"])
+    model.actor.optimizer.load_state_dict(state["actor_optimizer"])
+    model.critic.optimizer.load_state_dict(state["critic_optimizer"])
+    with torch.no_grad():
+        model.log_ent_coef.copy_(state["log_ent_coef"])
+    model.ent_coef_optimizer.load_state_dict(state["ent_coef_optimizer"])
+    buffer = model.replay_buffer
+    assert buffer is not None
+    for name in BUFFER_ARRAYS:
+        values = state["buffer"][name].numpy()
+        getattr(buffer, name)[: len(values)] = values
+    buffer.pos, buffer.full = int(state["buffer_pos"]), bool(state["buffer_full"])
+    model.num_timesteps, model._n_updates = int(state["num_timesteps"]), int(state["n_updates"])
+    model._episode_num = int(state["episode_num"])
+
+
 def train_seed(
     seed: int,
     settings: RLSettings,
@@ -137,8 +223,11 @@ def train_seed(
     env: CuttingEnv,
     device: torch.device,
     on_step: Progress | None,
+    run_dir: RunDir | None = None,
+    tensorboard: Path | None = None,
 ) -> tuple[SAC, _Record, float]:
-    """One SAC run; returns the model, what the callback recorded and the wall time."""
+    """One SAC run, resumed from `run_dir`'s checkpoint of this seed if it holds one, or taken
+    whole from its finished policy there; returns the model, its record and the wall time."""
     model = SAC(
         SACPolicy,
         env,
@@ -153,11 +242,34 @@ def train_seed(
         policy_kwargs=policy_kwargs(net),
         seed=seed,
         device=device,
+        tensorboard_log=str(tensorboard) if tensorboard is not None else None,
     )
-    record = _Record(settings.steps, f"rl policy seed {seed}", on_step)
-    t0 = time.perf_counter()
-    model.learn(settings.steps, callback=record, log_interval=None)  # no dumps: the callback reads the loss
-    return model, record, time.perf_counter() - t0
+    finished = run_dir.path / f"seed-{seed}-done.pt" if run_dir else None
+    checkpoint = run_dir.path / f"seed-{seed}.pt" if run_dir else None
+    record = _Record(settings.steps, f"rl policy seed {seed}", on_step, checkpoint)
+    if finished is not None and finished.is_file():
+        state = load_checkpoint(finished, device)
+        model.policy.load_state_dict(state["policy"])
+        record.restore(json.loads(state["record"]), int(state["num_timesteps"]))
+        return model, record, record.seconds_before
+    if checkpoint is not None and checkpoint.is_file():
+        state = load_checkpoint(checkpoint, device)
+        restore_sac(model, state)
+        record.restore(json.loads(state["record"]), model.num_timesteps)
+    # SB3 logs only when it dumps (every 4 episodes here), and only with --tensorboard; the
+    # callback reads each critic loss before a dump clears it.
+    model.learn(
+        settings.steps - model.num_timesteps,
+        callback=record,
+        log_interval=4 if tensorboard is not None else None,
+        tb_log_name=f"{STAGE}-rl-{run_dir.run_id if run_dir else 'run'}-seed{seed}",
+        reset_num_timesteps=record.resumed_at is None,
+    )
+    if finished is not None and checkpoint is not None:
+        state = {"policy": model.policy.state_dict(), "num_timesteps": model.num_timesteps}
+        save_checkpoint(finished, state | {"record": json.dumps(record.state())})
+        checkpoint.unlink(missing_ok=True)
+    return model, record, record.seconds()
 
 
 def run(
@@ -168,6 +280,8 @@ def run(
     *,
     device: torch.device,
     precision: Precision | str = Precision.auto,
+    resume: bool = True,
+    tensorboard: Path | None = None,
     on_step: Progress | None = None,
 ) -> RLSummary:
     """`precision`: the estimator's inference inside the training env (SAC's networks are float32)."""
@@ -190,10 +304,17 @@ def run(
     existing = find_matching(store, "policy", STAGE, params, [cores_ds, est_ds])
     if existing is not None:
         return RLSummary(existing.ref, 0.0, True, existing.attrs["validation"], existing.attrs["training"])
-    with torch_threads(CPU_THREADS):
-        kept, per_seed, validation = train_and_validate(
-            cores, est_ds, settings, net, energy, device, used, on_step
+    run_dir = RunDir(store, STAGE, {"cores": cores_ds.as_parent(), "estimator": est_ds.as_parent(), **params})
+    if not resume:
+        run_dir.remove()
+        run_dir = RunDir(
+            store, STAGE, {"cores": cores_ds.as_parent(), "estimator": est_ds.as_parent(), **params}
         )
+    with torch_threads(CPU_THREADS), training_log(tensorboard, f"{STAGE}-rl-{run_dir.run_id}") as log:
+        kept, per_seed, validation = train_and_validate(
+            cores, est_ds, settings, net, energy, device, used, on_step, run_dir, tensorboard
+        )
+        log.hparams(params, validation)
     model, record = kept
     learn, held = split_train(cores, settings.held_out)
     best = next(s for s in per_seed if s["kept"])
@@ -222,8 +343,10 @@ def run(
             kind=KIND,
             validation=validation,
             precision=described(used, requested, "cpu"),
+            run={"id": run_dir.run_id, "tensorboard": str(tensorboard) if tensorboard else None},
         )
     assert w.dataset is not None
+    run_dir.remove()
     return RLSummary(w.dataset.ref, time.perf_counter() - t0, False, validation, training)
 
 
@@ -247,6 +370,8 @@ def train_and_validate(
     device: torch.device,
     precision: Precision,
     on_step: Progress | None,
+    run_dir: RunDir | None = None,
+    tensorboard: Path | None = None,
 ) -> tuple[tuple[SAC, _Record], list[dict[str, Any]], dict[str, dict[str, float]]]:
     """Train every seed and keep the best on the held-out cores: ((model, its record), per-seed
     summaries, the kept policy's closed-loop scores on the held-out and eval cores)."""
@@ -259,10 +384,11 @@ def train_and_validate(
     for k in range(settings.seeds):
         seed = settings.seed + k
         env = CuttingEnv(learn_contours, estimate, image, scene, settings.env, energy)
-        model, record, seconds = train_seed(seed, settings, net, env, device, on_step)
+        model, record, seconds = train_seed(seed, settings, net, env, device, on_step, run_dir, tensorboard)
         score = closed_loop_scores(RLMethod(model.policy, image, scene), held_contours, estimate, scene)
         runs.append((model, record))
-        per_seed.append({"seed": seed, "seconds": seconds, "held_out": score, **record.summary()})
+        resumed = {"resumed_at_step": record.resumed_at} if record.resumed_at is not None else {}
+        per_seed.append({"seed": seed, "seconds": seconds, "held_out": score, **record.summary(), **resumed})
     kept = int(np.argmax([s["held_out"]["cut_mass"] for s in per_seed]))
     for k, s in enumerate(per_seed):
         s["kept"] = k == kept

@@ -332,7 +332,7 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
 def test_tensorboard_event_files_are_written(cli, fresh_store: Store, tmp_path: Path) -> None:
     gen_cores.run(fresh_store, presets.cores(Preset.tiny), SceneConfig())
     logs = tmp_path / "tb"
-    cli.json(
+    result = cli.json(
         "train-estimator",
         "--preset",
         "tiny",
@@ -346,9 +346,16 @@ def test_tensorboard_event_files_are_written(cli, fresh_store: Store, tmp_path: 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     [run] = list(logs.iterdir())
+    run_attr = fresh_store.open(result["ref"]).attrs["run"]
+    assert run.name == f"train-estimator-{run_attr['id']}" and run_attr["tensorboard"] == str(run)
     events = EventAccumulator(str(run))
     events.Reload()
-    assert [s.step for s in events.Scalars("loss/train")] == [1, 2]
+    for tag in ("loss/train", "loss/val", "iou/val"):  # the validation curve: a fixed eval batch
+        assert [s.step for s in events.Scalars(tag)] == [1, 2], tag
+    assert 0.0 <= events.Scalars("iou/val")[-1].value <= 1.0
+    hparams = EventAccumulator(str(run), size_guidance={"tensors": 0})
+    hparams.Reload()
+    assert "_hparams_/session_start_info" in hparams.summary_metadata  # the HPARAMS tab's record
 
 
 def test_the_broad_family_is_valid_new_and_never_an_ood_generator(tiny_store: Store) -> None:

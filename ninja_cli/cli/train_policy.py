@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from enum import Enum
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -96,11 +97,7 @@ def train_policy(
     with user_errors():
         check_output_folder(tensorboard, "--tensorboard")
         if kind is PolicyKind.rl:
-            given = [
-                name
-                for name, value in (("--data", data), ("--epochs", epochs), ("--tensorboard", tensorboard))
-                if value is not None
-            ]
+            given = [name for name, value in (("--data", data), ("--epochs", epochs)) if value is not None]
             if given:
                 verb = "apply" if len(given) > 1 else "applies"
                 raise ConfigError(
@@ -115,6 +112,8 @@ def train_policy(
                 precision,
                 open_store(data_dir),
                 json_out,
+                resume,
+                tensorboard,
             )
             return
         given = [
@@ -194,6 +193,8 @@ def _train_rl(
     precision: Precision,
     store: Store,
     json_out: bool,
+    resume: bool,
+    tensorboard: Path | None,
 ) -> None:
     """train-policy --kind rl: the SAC baseline, its closed-loop validation printed per split."""
     from stages import train_rl as stage
@@ -207,6 +208,8 @@ def _train_rl(
             settings,
             device=device,
             precision=precision,
+            resume=resume,
+            tensorboard=tensorboard,
             on_step=on_step,
         )
     if json_out:

@@ -130,7 +130,8 @@ def load_checkpoint(checkpoint: Path, device: torch.device) -> dict:
     return state
 
 
-def _save(path: Path, state: dict) -> None:
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write `state` (tensors and plain values) atomically: a kill leaves the old checkpoint or the new."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     torch.save(state, tmp)
     with tmp.open("rb") as f:
@@ -191,7 +192,7 @@ def fit(
                 history.val_loss.append(float(validate(net)))
         history.seconds.append(time.perf_counter() - t0)
         if checkpoint is not None:
-            _save(
+            save_checkpoint(
                 checkpoint,
                 {
                     "epoch": epoch + 1,
