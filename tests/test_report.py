@@ -1,8 +1,13 @@
 """The evaluation report: episode figures, Table I, and the static HTML opened in a real browser.
 
-The browser test drives Debian's `chromium` through Playwright (Playwright's own browser
-download is not reachable here). Without chromium it is skipped, unless
+The browser tests drive Debian's `chromium` through Playwright (Playwright's own browser
+download is not reachable here). Without chromium they are skipped, unless
 ROBONINJA_REQUIRE_BROWSER is set (as .ci/run does), where a missing browser fails.
+
+Legibility is measured on matplotlib's own figures: every text drawn, at the pixel size the
+report shows it (its font size at the figure's dpi, scaled by the width the page displays the
+image at over its width in pixels), and every text's box against the others and the other
+panels' frames.
 """
 
 from __future__ import annotations
@@ -10,13 +15,20 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
+from itertools import combinations
 from pathlib import Path
 
 import matplotlib.image
 import numpy as np
 import pytest
 import shapely
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.text import Text
+from matplotlib.transforms import Bbox
 
 from ninja_cli import kinematics, presets
 from ninja_cli.config import Preset, SceneConfig
@@ -25,13 +37,16 @@ from ninja_cli.evaluation.closed_loop import OUTCOMES
 from ninja_cli.evaluation.episode_metrics import METRIC_NAMES
 from ninja_cli.geometry.raster import rasterize
 from ninja_cli.report import html_report
+from ninja_cli.report.ablation_plot import plot_ablation
 from ninja_cli.report.episode_plots import (
+    COLUMN_PX,
     PANEL_DPI,
     PANEL_INCHES,
     Evaluation,
     iterations,
     panel_grid,
     plot_episode,
+    plot_summary,
 )
 from ninja_cli.report.html_report import table_one_html, write_report
 from ninja_cli.report.plots import parent_cores
@@ -40,6 +55,9 @@ from stages import gen_cores
 
 METHODS = ["roboninja", "non_adaptive"]
 RETRACT_MOVES = 3
+MIN_TEXT_PX = 10  # issue #19: every figure's text at 100% zoom in a 1400 px window
+WINDOW = {"width": 1400, "height": 900}
+HITS = {"non_adaptive": 3, "greedy": 1, "nn": 7, "rl": 12}  # collisions, and so iterations, per episode
 
 
 @dataclass
@@ -74,9 +92,11 @@ class Script:
         self.contacts.append(np.full(2, np.nan))
 
 
-def scripted_episode(scene: SceneConfig, contour: np.ndarray, adaptive: bool) -> tuple[Script, str]:
+def scripted_episode(
+    scene: SceneConfig, contour: np.ndarray, adaptive: bool, hits: int = 3
+) -> tuple[Script, str]:
     """Adaptive: two collisions, then down to the board beside the core. Non-adaptive: the
-    same straight cut hits the core three times and gives up on the third, unretracted."""
+    same straight cut hits the core `hits` times and gives up on the last, unretracted."""
     script = Script(kinematics.start_pose(scene), [], [], [], [])
     top = float(contour[:, 1].max())
     reach = max(1, int((scene.knife_start[1] - top) / scene.step_length) - 1)
@@ -90,9 +110,9 @@ def scripted_episode(scene: SceneConfig, contour: np.ndarray, adaptive: bool) ->
             script.forward(1, 0.0, -scene.step_length, 0.0)
         return script, "complete"
     script.forward(reach, 0.0, -scene.step_length, 0.0)
-    for k in range(3):
-        script.collide(contour, retract=k < 2)
-        if k < 2:
+    for k in range(hits):
+        script.collide(contour, retract=k < hits - 1)
+        if k < hits - 1:
             script.forward(RETRACT_MOVES - 1, 0.0, -scene.step_length, 0.0)
     return script, "collisions"
 
@@ -108,11 +128,15 @@ def estimates(contour: np.ndarray, cores: CoreSet, n_collisions: int) -> np.ndar
 
 
 def table_of(
-    metrics: np.ndarray, method_codes: np.ndarray, split_codes: np.ndarray, splits: list[str]
+    metrics: np.ndarray,
+    method_codes: np.ndarray,
+    split_codes: np.ndarray,
+    splits: list[str],
+    methods: list[str],
 ) -> dict:
     """attrs["table"] as the evaluate stage writes it, null where a mean is NaN (JSON has no NaN)."""
     table: dict[str, dict[str, dict]] = {}
-    for m, method in enumerate(METHODS):
+    for m, method in enumerate(methods):
         table[method] = {}
         for s, split in enumerate(splits):
             chosen = (method_codes == m) & (split_codes == s)
@@ -124,19 +148,20 @@ def table_of(
     return table
 
 
-def write_evaluation(store: Store, cores: CoreSet) -> Dataset:
-    """2 methods × (2 eval + 2 OOD cores), written through the store like the evaluate stage."""
+def write_evaluation(store: Store, cores: CoreSet, methods: list[str] = METHODS) -> Dataset:
+    """`methods` × (2 eval + 2 OOD cores), written through the store like the evaluate stage: the
+    first adapts, the others hit the core HITS[method] times."""
     scene = cores.scene
     picks = [("eval", i) for i in cores.indices("eval")[:2]] + [("ood", i) for i in cores.indices("ood")[:2]]
     splits = ["eval", "ood"]
     rows: dict[str, list] = {k: [] for k in ("pose", "move", "collision", "contact")}
     meta: dict[str, list] = {k: [] for k in ("ends", "core", "split", "method", "outcome", "stop", "metrics")}
     est_masks, est_episode, est_move = [], [], []
-    for m in range(len(METHODS)):
+    for m, method in enumerate(methods):
         for split, core in picks:
             e = len(meta["ends"])
             contour = cores.contour(core)
-            script, outcome = scripted_episode(scene, contour, adaptive=m == 0)
+            script, outcome = scripted_episode(scene, contour, adaptive=m == 0, hits=HITS.get(method, 3))
             n = len(script.moves)
             collided = np.flatnonzero(script.collisions)
             rows["pose"] += script.poses
@@ -157,7 +182,7 @@ def write_evaluation(store: Store, cores: CoreSet) -> Dataset:
             est_episode += [e] * (len(collided) + 1)
             est_move += [-1, *collided.tolist()]
     metrics = np.array(meta["metrics"])
-    table = table_of(metrics, np.array(meta["method"]), np.array(meta["split"]), splits)
+    table = table_of(metrics, np.array(meta["method"]), np.array(meta["split"]), splits, methods)
     n_moves = len(rows["move"])
     with writer(store, "evaluation", stage="test", params={}, parents=[cores.dataset]) as w:
         w.array("data/pose", np.array(rows["pose"]))
@@ -177,7 +202,7 @@ def write_evaluation(store: Store, cores: CoreSet) -> Dataset:
         w.array("estimate/episode", np.array(est_episode, np.int64))
         w.array("estimate/move", np.array(est_move, np.int64))
         w.attrs.update(
-            methods=METHODS,
+            methods=methods,
             outcomes=OUTCOMES,
             splits=splits,
             metric_names=METRIC_NAMES,
@@ -192,16 +217,110 @@ def write_evaluation(store: Store, cores: CoreSet) -> Dataset:
 
 
 @dataclass(frozen=True)
+class Drawn:
+    """A saved figure, drawn again at the dpi it was saved with: the texts that drew, and their boxes."""
+
+    figure: Figure
+    dpi: float  # as saved (closing the figure resets its own)
+    width: int  # px, as saved
+    height: int
+    texts: list[tuple[Text, Bbox, Axes | None]]  # a text, its box, the panel it belongs to
+    frames: list[tuple[Axes, Bbox]]  # the panels that show a frame
+
+    @property
+    def smallest_text_px(self) -> float:
+        return min(t.get_fontsize() for t, _, _ in self.texts) * self.dpi / 72
+
+
+@contextmanager
+def saved_figures() -> Iterator[dict[str, Drawn]]:
+    """Every figure saved inside the block, by file name, as `Drawn`."""
+    found: dict[str, Drawn] = {}
+    save = Figure.savefig
+
+    def savefig(fig: Figure, path: Path, *args: object, dpi: float, **kwargs: object) -> None:
+        save(fig, path, *args, dpi=dpi, **kwargs)
+        found[Path(path).name] = drawn(fig, dpi)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(Figure, "savefig", savefig)
+        yield found
+
+
+def drawn(fig: Figure, dpi: float) -> Drawn:
+    """Draw `fig` (closed or not) at `dpi` and note each text as it draws (an empty or hidden
+    one draws nothing, and a tick outside the view is never drawn)."""
+    texts: list[Text] = []
+    draw_text = Text.draw
+
+    def draw(text: Text, renderer) -> None:
+        if text.get_visible() and text.get_text().strip():
+            texts.append(text)
+        draw_text(text, renderer)
+
+    FigureCanvasAgg(fig)  # pyplot's close left it a canvas that cannot draw
+    fig.set_dpi(dpi)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(Text, "draw", draw)
+        fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    width, height = fig.canvas.get_width_height()
+    owner = {id(t): ax for ax in fig.axes for t in ax.findobj(Text)}  # a tick label's .axes is None
+    boxes = [(t, t.get_window_extent(renderer), owner.get(id(t))) for t in texts]
+    frames = [(ax, ax.get_window_extent(renderer)) for ax in fig.axes if ax.axison]
+    return Drawn(fig, dpi, width, height, boxes, frames)
+
+
+def legibility_problems(figure: Drawn, shown_px: float) -> list[str]:
+    """What keeps `figure`, shown `shown_px` wide, from being read: text under MIN_TEXT_PX, text
+    cut off at the figure's edge, text over another panel's frame, texts over each other."""
+    scale = shown_px / figure.width
+    problems = []
+    boxes = [(text, box.padded(-1), ax) for text, box, ax in figure.texts]  # touching is not overlapping
+    for text, box, owner in boxes:
+        name = repr(text.get_text())
+        px = text.get_fontsize() * figure.dpi / 72 * scale
+        if px < MIN_TEXT_PX:
+            problems.append(f"{name} is {px:.1f} px")
+        if box.x0 < 0 or box.y0 < 0 or box.x1 > figure.width or box.y1 > figure.height:
+            problems.append(f"{name} runs off the figure")
+        problems += [
+            f"{name} lies on another panel"
+            for ax, frame in figure.frames
+            if ax is not owner and box.overlaps(frame)
+        ]
+    for (a, box_a, _), (b, box_b, _) in combinations(boxes, 2):
+        if box_a.overlaps(box_b):
+            problems.append(f"{a.get_text()!r} overlaps {b.get_text()!r}")
+    return problems
+
+
+@dataclass(frozen=True)
 class Report:
     dataset: Dataset
     cores: CoreSet
     index: Path
     steps: list[tuple[int, int]]
+    figures: dict[str, Drawn]  # by file name: the summary, the episodes' and the ablation figure
+
+
+def draw_ablation(path: Path) -> Path:
+    """A τ+ sweep's figure, its results shaped as stages.ablate returns them."""
+    values = [0.0, 0.005, 0.01, 0.015, 0.02]
+    results = [
+        {
+            split: {"cut_mass": 0.9 - 0.1 * k - d, "collision_ratio": 0.1 + 0.02 * k + d}
+            for split, d in (("eval", 0), ("ood", 0.05))
+        }
+        for k in range(len(values))
+    ]
+    return plot_ablation("tolerance-increment", values, results, ["eval", "ood"], path, default=0.005)
 
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory: pytest.TempPathFactory) -> Report:
-    """One synthetic evaluation dataset over a tiny cores version, and its report."""
+    """One synthetic evaluation dataset over a tiny cores version, and its report with an
+    ablation figure."""
     root = tmp_path_factory.mktemp("report")
     store = Store(root / "data")
     gen_cores.run(store, presets.cores(Preset.tiny), SceneConfig())
@@ -210,10 +329,19 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Report:
     found = parent_cores(ds)
     assert found is not None
     extra = root / "ablation tolerance.png"
-    matplotlib.image.imsave(extra, np.linspace(0, 1, 64 * 64).reshape(64, 64))
     steps: list[tuple[int, int]] = []
-    index = write_report(ds, found, root / "report", [extra], on_step=lambda d, t: steps.append((d, t)))
-    return Report(ds, found, index, steps)
+    with saved_figures() as figures:
+        draw_ablation(extra)
+        figures["ablation_tolerance.png"] = figures.pop(extra.name)  # the name the report copies it to
+        index = write_report(ds, found, root / "report", [extra], on_step=lambda d, t: steps.append((d, t)))
+    return Report(ds, found, index, steps, figures)
+
+
+@pytest.fixture(scope="module")
+def five_methods(report: Report) -> Evaluation:
+    """Table I's five methods, episodes of 1 to 12 iterations: the widest figures a report draws."""
+    store = Store(report.dataset.path.parent.parent)
+    return Evaluation(write_evaluation(store, report.cores, ["roboninja", *HITS]))
 
 
 def test_iterations_end_after_each_retraction_and_the_last_runs_to_the_end() -> None:
@@ -231,8 +359,9 @@ def test_a_collision_without_retraction_still_ends_its_iteration() -> None:
 
 
 def test_many_iterations_wrap_into_evenly_filled_rows() -> None:
-    """Up to six panels in one row; more wrap, seven as 4 + 3 rather than 6 + 1."""
-    assert [panel_grid(n) for n in (1, 6, 7, 12, 13)] == [(1, 1), (1, 6), (2, 4), (2, 6), (3, 5)]
+    """Up to five panels in one row (the report's column); more wrap, seven as 4 + 3 rather
+    than 5 + 2."""
+    assert [panel_grid(n) for n in (1, 5, 6, 7, 12, 13)] == [(1, 1), (1, 5), (2, 3), (2, 4), (3, 4), (3, 5)]
 
 
 def test_table_one_puts_splits_side_by_side_escapes_names_and_marks_the_best() -> None:
@@ -250,13 +379,69 @@ def test_table_one_puts_splits_side_by_side_escapes_names_and_marks_the_best() -
 
 
 def test_episode_figure_has_one_panel_per_iteration(report: Report, tmp_path: Path) -> None:
-    """The adaptive episode collides twice: three panels of ~250 px side by side."""
+    """The adaptive episode collides twice: three panels of 240 px side by side."""
     ev = Evaluation(report.dataset)
     episode = ev.episode(0)
     assert len(iterations(episode.move, episode.collision)) == 3
     height, width, _ = matplotlib.image.imread(plot_episode(ev, 0, report.cores, tmp_path / "e.png")).shape
     assert width == round(3 * PANEL_INCHES * PANEL_DPI)
     assert height > PANEL_INCHES * PANEL_DPI
+
+
+EPISODE_OF = {1: 8, 3: 0, 7: 12, 12: 16}  # iterations → an episode of five_methods with as many
+FIGURES = [
+    "summary",
+    "summary of five methods",
+    "ablation",
+    *(f"episode of {n} iterations" for n in EPISODE_OF),
+]
+
+
+def draw(figure: str, report: Report, five_methods: Evaluation, folder: Path) -> None:
+    """Draw one of FIGURES into `folder`, as the report draws it."""
+    if figure == "summary":
+        plot_summary(Evaluation(report.dataset), folder / "s.png")
+    elif figure == "summary of five methods":
+        plot_summary(five_methods, folder / "s.png")
+    elif figure == "ablation":
+        draw_ablation(folder / "a.png")
+    else:
+        plot_episode(five_methods, EPISODE_OF[int(figure.split()[2])], report.cores, folder / "e.png")
+
+
+@pytest.mark.parametrize("figure", FIGURES)
+def test_report_figures_fit_the_page_and_read_at_100_percent(
+    figure: str, report: Report, five_methods: Evaluation, tmp_path: Path
+) -> None:
+    """Each figure fits the report's column, so the browser shows it at its own pixels (the
+    browser test checks that), and there every text is ≥ 10 px and clear of the others and of
+    other panels' frames (on main before issue #19 the summary of five methods was 1540 px wide
+    with 6 pt labels, 7 px on the page, and the episode legend 9.7 px)."""
+    with saved_figures() as saved:
+        draw(figure, report, five_methods, tmp_path)
+    (drawn_figure,) = saved.values()
+    if figure.startswith("episode"):
+        assert sum(ax.axison for ax in drawn_figure.figure.axes) == int(figure.split()[2])
+    assert drawn_figure.width <= COLUMN_PX
+    assert legibility_problems(drawn_figure, drawn_figure.width) == []
+
+
+def test_the_legibility_check_sees_small_clipped_and_overlapping_text() -> None:
+    """The check itself, on a figure with each fault: a 6 pt label, a title running off the
+    edge, a second row's title on the first row's frame, and two labels on each other."""
+    fig = Figure(figsize=(4, 4))
+    top, bottom = fig.add_axes((0.1, 0.55, 0.8, 0.35)), fig.add_axes((0.1, 0.1, 0.8, 0.44))
+    top.set_title("a title far too long to fit in a figure four inches wide", fontsize=12)
+    bottom.set_title("on the frame above", fontsize=10)
+    bottom.text(0.5, 0.5, "tiny", fontsize=6)
+    bottom.text(0.2, 0.2, "here", fontsize=10)
+    bottom.text(0.21, 0.2, "there", fontsize=10)
+    problems = legibility_problems(drawn(fig, 100), 400)
+    assert "'tiny' is 8.3 px" in problems
+    assert any("runs off the figure" in p for p in problems)
+    assert "'on the frame above' lies on another panel" in problems
+    assert "'here' overlaps 'there'" in problems
+    assert not any(p.startswith("'tiny' is") for p in legibility_problems(drawn(fig, 100), 800))  # shown 2×
 
 
 def test_report_counts_its_progress(report: Report) -> None:
@@ -310,6 +495,16 @@ def _open_and_check(page, url: str) -> None:
     assert not broken, f"{url}: images did not load: {broken}"
 
 
+def _keep_screenshot(page, folder: Path, name: str) -> None:
+    """A full-page screenshot in `folder`, copied to $ROBONINJA_TEST_ARTIFACTS where CI sets it."""
+    shot = folder / name
+    page.screenshot(path=str(shot), full_page=True)
+    if os.environ.get("ROBONINJA_TEST_ARTIFACTS"):
+        artifacts = Path(os.environ["ROBONINJA_TEST_ARTIFACTS"])
+        artifacts.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(shot, artifacts / shot.name)
+
+
 def _links(page) -> list[tuple[str, str]]:
     return page.eval_on_selector_all("a[href]", "as => as.map(a => [a.getAttribute('href'), a.href])")
 
@@ -318,7 +513,7 @@ def test_report_opens_offline_in_a_browser_and_every_link_and_image_loads(
     report: Report, browser, tmp_path: Path
 ) -> None:
     """index.html and its pages load from file://, relative links only, all images decode."""
-    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page = browser.new_page(viewport=WINDOW)
     requests: list[str] = []
     page.on("request", lambda r: requests.append(r.url))
     index_url = report.index.as_uri()
@@ -329,12 +524,7 @@ def test_report_opens_offline_in_a_browser_and_every_link_and_image_loads(
     assert page.locator("table.table-i tbody tr").count() == len(METHODS)
     assert page.locator("table.episodes tbody tr").count() == 8
     assert page.locator("img[src='figures/ablation_tolerance.png']").count() == 1
-    shot = tmp_path / "report-index.png"
-    page.screenshot(path=str(shot), full_page=True)
-    if os.environ.get("ROBONINJA_TEST_ARTIFACTS"):
-        artifacts = Path(os.environ["ROBONINJA_TEST_ARTIFACTS"])
-        artifacts.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(shot, artifacts / shot.name)
+    _keep_screenshot(page, tmp_path, "report-index.png")
     index_links = _links(page)
     assert len(index_links) == 8
     for raw, url in index_links:
@@ -352,4 +542,33 @@ def test_report_opens_offline_in_a_browser_and_every_link_and_image_loads(
     assert all(u.startswith("file://") for u in requests), [
         u for u in requests if not u.startswith("file://")
     ]
+    page.close()
+
+
+def test_report_figures_read_at_100_percent_in_a_1400_px_window(
+    report: Report, browser, tmp_path: Path
+) -> None:
+    """In a 1400 px window every image of every page shows its smallest text at ≥ 10 px: the
+    figure's smallest font (measured in matplotlib) × the width chromium shows it at over its
+    own. The content column is the COLUMN_PX the figures are sized for."""
+    page = browser.new_page(viewport=WINDOW)
+    pages = [report.index, *sorted((report.index.parent / "episodes").glob("*.html"))]
+    seen = set()
+    for path in pages:
+        _open_and_check(page, path.as_uri())
+        assert page.evaluate("getComputedStyle(document.body).width") == f"{COLUMN_PX}px"
+        shown = page.eval_on_selector_all(
+            "img", "imgs => imgs.map(i => [i.getAttribute('src'), i.naturalWidth, i.clientWidth])"
+        )
+        for src, natural, width in shown:
+            figure = report.figures[Path(src).name]
+            assert natural == figure.width, src
+            px = figure.smallest_text_px * width / natural
+            assert px >= MIN_TEXT_PX, (
+                f"{path.name}: {src} is shown {width} of {natural} px wide, its text {px:.1f} px"
+            )
+            seen.add(Path(src).name)
+        if path in pages[:2]:  # the index and an episode's page, to look at
+            _keep_screenshot(page, tmp_path, f"report-{path.stem}-1400.png")
+    assert seen == set(report.figures)
     page.close()

@@ -33,8 +33,12 @@ from ninja_cli.store.store import Dataset
 MEAT, MEAT_EDGE, TRUE_CORE, ESTIMATE = "#f7e0cc", "#b07850", "#9a9a9a", "#8b4513"
 FORWARD_PATH, EARLIER_PATH, RETRACT_PATH, CONTACT = "#2b6cb0", "#9dbbe0", "#d62728", "black"
 BLADE = "0.3"  # the blade where the iteration's forward path ends
-PANEL_INCHES, PANEL_DPI = 2.5, 100  # ~250 px per panel
-MAX_COLUMNS = 6
+COLUMN_PX = 1200  # the report pages' content width (html_report's CSS): a figure no wider is
+# shown at its own pixels, so its text at the size drawn here, ≥ 10 px
+PANEL_DPI, MAX_COLUMNS = 100, 5
+PANEL_INCHES = COLUMN_PX / PANEL_DPI / MAX_COLUMNS  # 240 px: a full row fills the column
+TITLE_PT, LEGEND_PT, SUPTITLE_PT = 8.0, 8.0, 9.5  # 11, 11 and 13 px at PANEL_DPI
+SUMMARY_DPI = 100
 FORWARD, RETRACT = 0, 1  # data/move's codes, as closed_loop's (importing it would pull in torch)
 
 
@@ -177,6 +181,12 @@ def _pose_before(episode: EpisodeRecord, row: int) -> np.ndarray:
     return episode.start if row == 0 else episode.poses[row - 1]
 
 
+def _view(scene: SceneConfig) -> tuple[tuple[float, float], tuple[float, float]]:
+    """A panel's x and y limits: the block, a margin left of it, up to the knife's spine at the start."""
+    x_view = (scene.meat_lower[0] - 0.02, scene.meat_upper[0] + 0.01)
+    return x_view, (0.0, scene.knife_start[1] + scene.blade_height)
+
+
 def _draw_iteration(
     ax: plt.Axes, episode: EpisodeRecord, its: list[Iteration], i: int, ev: Evaluation, cores: CoreSet
 ) -> None:
@@ -212,13 +222,14 @@ def _draw_iteration(
     contacts = episode.contact[: it.stop][episode.collision[: it.stop]]
     contacts = contacts[np.all(np.isfinite(contacts), axis=1)]
     ax.plot(contacts[:, 0], contacts[:, 1], "x", color=CONTACT, ms=6, mew=1.5, zorder=6)
-    ax.set_xlim(x0 - 0.02, x1 + 0.01)
-    ax.set_ylim(0.0, scene.knife_start[1] + scene.blade_height)
+    xlim, ylim = _view(scene)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
     ending = "collision" if it.collided else "end"
-    ax.set_title(f"iteration {i + 1} ({it.stop - it.start} moves, {ending})", fontsize=8)
+    ax.set_title(f"iteration {i + 1} ({it.stop - it.start} moves, {ending})", fontsize=TITLE_PT)
 
 
 LEGEND = [
@@ -238,37 +249,52 @@ def panel_grid(n: int) -> tuple[int, int]:
 
 
 def plot_episode(ev: Evaluation, e: int, cores: CoreSet, path: Path) -> Path:
-    """Fig. 6/7 for episode `e`: one panel per iteration, at most six to a row."""
+    """Fig. 6/7 for episode `e`: one panel per iteration, at most MAX_COLUMNS to a row.
+
+    The layout is fixed, in inches, not tight_layout (a seventh of a page's drawing time): each
+    panel's frame has the scene's aspect, so set_aspect("equal") leaves it where it is put, and
+    each row's titles get their own band above it, clear of the row before.
+    """
     episode = ev.episode(e)
     its = iterations(episode.move, episode.collision) or [Iteration(0, 0, 0, False)]
     rows, cols = panel_grid(len(its))
-    ncol = min(len(LEGEND), 2 * cols)  # two entries fit under one panel
-    title_inches, legend_inches = 0.45, 0.1 + 0.18 * math.ceil(len(LEGEND) / ncol)
-    height = PANEL_INCHES * rows + title_inches + legend_inches
-    fig, axes = plt.subplots(rows, cols, figsize=(PANEL_INCHES * cols, height), squeeze=False)
-    for k, ax in enumerate(axes.flat):
-        if k < len(its):
-            _draw_iteration(ax, episode, its, k, ev, cores)
-        else:
-            ax.set_axis_off()
+    wide = max(cols, 2)  # one panel alone is narrower than the figure's title and legend
+    ncol = len(LEGEND) if wide >= 3 else math.ceil(len(LEGEND) / 2)
+    (left, right), (low, high) = _view(ev.scene)
+    aspect = (high - low) / (right - left)
+    gap = 0.12  # between neighbouring frames
+    frame_w = PANEL_INCHES - gap
+    frame_h = frame_w * aspect
+    title_h = (1.3 * TITLE_PT + 10) / 72  # a line, matplotlib's title pad (6 pt) and 4 pt to spare
+    suptitle_h = (2 * 1.3 * SUPTITLE_PT + 10) / 72
+    legend_h = (math.ceil(len(LEGEND) / ncol) * 1.7 * LEGEND_PT + 10) / 72
+    width, height = PANEL_INCHES * wide, suptitle_h + rows * (title_h + frame_h) + legend_h
+    fig = plt.figure(figsize=(width, height))
+    x0 = (width - PANEL_INCHES * cols + gap) / 2
+    for k in range(len(its)):
+        row, col = divmod(k, cols)
+        bottom = height - suptitle_h - (row + 1) * (title_h + frame_h)
+        ax = fig.add_axes(
+            ((x0 + col * PANEL_INCHES) / width, bottom / height, frame_w / width, frame_h / height)
+        )
+        _draw_iteration(ax, episode, its, k, ev, cores)
     metrics = episode.metrics
     fig.suptitle(
         f"{label(episode.method)} · core {episode.core_index} ({episode.split}, {cores.category(episode.core_index)})"
         f" · {episode.outcome}\ncut mass {metrics.get('cut_mass', math.nan):.2f},"
         f" {int(np.sum(episode.collision))} collisions, {len(episode.move)} moves",
-        fontsize=9,
+        fontsize=SUPTITLE_PT,
+        y=1 - 4 / 72 / height,
     )
-    fig.legend(handles=LEGEND, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
-    # a fixed layout, not tight_layout: the panels carry no ticks, so the margins are known, and
-    # tight_layout cost a seventh of a page's drawing time
-    panel_title = 0.22 / PANEL_INCHES  # room for a panel's title, as a share of a panel
-    fig.subplots_adjust(
-        left=0.04 / cols,
-        right=1 - 0.04 / cols,
-        bottom=legend_inches / height,
-        top=1 - (title_inches + 0.22) / height,
-        wspace=0.06,
-        hspace=panel_title * 1.4,
+    fig.legend(
+        handles=LEGEND,
+        loc="lower center",
+        ncol=ncol,
+        fontsize=LEGEND_PT,
+        frameon=False,
+        handlelength=1.5,
+        columnspacing=1.2,
+        borderaxespad=0.2,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=PANEL_DPI)
@@ -277,29 +303,32 @@ def plot_episode(ev: Evaluation, e: int, cores: CoreSet, path: Path) -> Path:
 
 
 def plot_summary(ev: Evaluation, path: Path) -> Path:
-    """Completion and cut mass per method, one bar per split: Table I at a glance."""
+    """Completion and cut mass per method, one bar per split: Table I at a glance, no wider than
+    the report's column, with the splits' legend below the panels, clear of the bars."""
     splits = [s for s in ev.splits if any(s in ev.table.get(m, {}) for m in ev.methods)]
     methods = [m for m in ev.methods if m in ev.table]
-    fig, axes = plt.subplots(1, 2, figsize=(max(6.0, 1.4 * len(methods) * 2), 3.2), squeeze=False)
-    width = 0.8 / max(1, len(splits))
+    width = min(COLUMN_PX / SUMMARY_DPI, max(6.5, 2.4 * len(methods)))
+    fig, axes = plt.subplots(1, 2, figsize=(width, 3.6), squeeze=False, layout="constrained")
+    bar_width = 0.8 / max(1, len(splits))
     x = np.arange(len(methods))
     for ax, metric, title in zip(
         axes[0], ("completion", "cut_mass"), ("completion", "cut mass"), strict=True
     ):
         for k, split in enumerate(splits):
             values = [table_value(ev.table, m, split, metric) for m in methods]
-            bars = ax.bar(x + (k - (len(splits) - 1) / 2) * width, values, width, color=f"C{k}")
+            bars = ax.bar(x + (k - (len(splits) - 1) / 2) * bar_width, values, bar_width, color=f"C{k}")
             bars.set_label(SPLIT_LABELS.get(split, split))
-            ax.bar_label(bars, fmt="%.2f", fontsize=6, padding=1)
-        ax.set_xticks(x, [label(m) for m in methods], fontsize=7, rotation=20)
+            ax.bar_label(bars, fmt="%.2f", fontsize=7.5, padding=1)
+        ax.set_xticks(x, [label(m) for m in methods], rotation=20)
         ax.set_ylim(0, 1.1)
-        ax.set_title(title, fontsize=9)
-        ax.tick_params(labelsize=7)
+        ax.set_title(title, fontsize=10)
+        ax.tick_params(labelsize=8)
         ax.grid(axis="y", alpha=0.3)
-    axes[0][0].legend(fontsize=7, loc="upper right")
-    fig.suptitle(f"{ev.dataset.ref} ({ev.env} env)", fontsize=10)
-    fig.tight_layout()
+    fig.legend(
+        handles=axes[0][0].containers, loc="outside lower center", ncol=len(splits), fontsize=8, frameon=False
+    )
+    fig.suptitle(f"{ev.dataset.ref} ({ev.env} env)", fontsize=11)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=SUMMARY_DPI)
     plt.close(fig)
     return path

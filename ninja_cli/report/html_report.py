@@ -24,6 +24,7 @@ from ninja_cli.compute.workers import spawn_pool
 from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.errors import NinjaError
 from ninja_cli.report.episode_plots import (
+    COLUMN_PX,
     RETRACT,
     EpisodeRecord,
     Evaluation,
@@ -38,9 +39,10 @@ HIGHER_IS_BETTER = frozenset({"completion", "cut_mass"})  # Table I's ↑ column
 SUMMARY = "summary.png"
 SPLIT_ORDER = ("eval", "ood")  # the paper's in-distribution | OOD, then any other split
 
-CSS = """
-body { font: 14px/1.45 system-ui, sans-serif; margin: 1.5em auto; max-width: 1200px; padding: 0 1em;
-       color: #222; }
+CSS = (
+    "body { font: 14px/1.45 system-ui, sans-serif; margin: 1.5em auto; padding: 0 1em; color: #222;"
+    f" max-width: {COLUMN_PX}px; }}"
+    + """
 h1 { font-size: 1.4em; } h2 { font-size: 1.15em; margin-top: 1.6em; }
 table { border-collapse: collapse; margin: 0.5em 0; }
 th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: right; }
@@ -56,6 +58,7 @@ nav { margin: 0.5em 0; } nav a, nav span { margin-right: 1.2em; }
 .meta { color: #555; } details { margin: 1em 0; } summary { cursor: pointer; font-weight: bold; }
 pre { background: #f6f6f6; padding: 0.6em; overflow-x: auto; }
 """
+)
 
 
 def _e(value: object) -> str:
