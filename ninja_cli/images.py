@@ -34,10 +34,14 @@ from ninja_cli.kinematics import BLADE_HEIGHT
 
 DISTANCE_CLIP = 0.5  # image widths; the block is ~0.8 image widths wide
 TOLERANCE_RANGE = 0.02  # scene units: the largest tolerance the policy is trained for (original §7.1)
+KNIFE_FADE_PX = 1.5  # the knife image is 1 within half a pixel of the blade, 0 from this distance on
+KNIFE_SPINE = 0.5  # the knife image's brightness at the spine (1 at the tip)
 
 __all__ = [
     "CORE_THRESHOLD",
     "DISTANCE_CLIP",
+    "KNIFE_FADE_PX",
+    "KNIFE_SPINE",
     "TOLERANCE_RANGE",
     "collision_map",
     "collision_maps",
@@ -104,7 +108,7 @@ def knife_images(poses: torch.Tensor, image: ImageConfig, blade_height: float = 
     ex = dx - t * (blade_height * ax)
     ey = dy - t * (blade_height * ay)
     distance_px = torch.sqrt(ex * ex + ey * ey) / pixel_size(image)
-    return torch.clamp(1.5 - distance_px, 0.0, 1.0) * (1.0 - 0.5 * t)
+    return torch.clamp(KNIFE_FADE_PX - distance_px, 0.0, 1.0) * (1.0 - (1.0 - KNIFE_SPINE) * t)
 
 
 def tolerance_images(tolerance: torch.Tensor, resolution: int) -> torch.Tensor:

@@ -163,9 +163,9 @@ def test_models_load_and_export_to_identical_outputs(
             assert torch.equal(out, again(*inputs))
         folder = tmp_path / ref.replace("@", "_")
         cli.json("data", "export", ref, folder, "--data-dir", store.root)
-        assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json"}
+        assert {"model.safetensors", "config.json", "README.md"} <= {p.name for p in folder.iterdir()}
         config, exported = read_export(folder)
-        assert config["type"] == ds.kind and config["source"]["content_hash"] == ds.content_hash
+        assert config["roboninja_kind"] == ds.kind and config["source"]["content_hash"] == ds.content_hash
         with torch.no_grad():
             assert torch.equal(out, exported.eval()(*inputs))
         other = tmp_path / "imported"

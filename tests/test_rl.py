@@ -192,6 +192,5 @@ def test_cli_trains_an_rl_policy_and_rejects_options_of_other_kinds(rl_store: St
     one_line_error(
         cli("train-policy", "--seed", "2", "--cores", "cores@v1", "--data-dir", d), "--cores applies"
     )
-    one_line_error(
-        cli("data", "export", result["ref"], str(d / "out"), "--data-dir", d), "RL baseline", "evaluate"
-    )
+    exported = cli.json("data", "export", result["ref"], str(d / "out"), "--data-dir", d)
+    assert any(f.endswith("model.safetensors") for f in exported["files"])  # tests/test_export.py loads it

@@ -71,7 +71,7 @@ def show(
 
         info = describe(ds)
         if plot is not None:
-            from ninja_cli.report.plots import PLOTTERS  # matplotlib only when asked for
+            from ninja_cli.report.plots import PLOTTERS, missing_cores  # matplotlib only when asked for
 
             if ds.kind not in PLOTTERS:
                 raise NinjaError(
@@ -81,6 +81,7 @@ def show(
                 raise NinjaError(f"--plot {plot}: give a .png file name")
             try:
                 info["plot"] = str(PLOTTERS[ds.kind](ds, plot))
+                info["plot_note"] = missing_cores(ds)
             except NinjaError:
                 raise
             except OSError as e:
@@ -99,6 +100,12 @@ def show(
     out.print(f"  schema: {attrs['schema']['name']}/{attrs['schema']['version']}")
     parents = ", ".join(f"{p['kind']}@v{p['version']}" for p in attrs["parents"]) or "—"
     out.print(f"  parents: {parents}")
+    if "exported_from" in attrs:
+        source = attrs["exported_from"]
+        made_from = ", ".join(f"{p['ref']} ({p['hash'][:12]})" for p in source.get("parents", [])) or "—"
+        out.print(
+            f"  exported from: {source.get('ref')} ({str(source.get('content_hash'))[:12]}), made from {made_from}"
+        )
     out.print(f"  params: {attrs['params']}", soft_wrap=True)
     table = Table("array", "shape", "dtype", "chunks")
     weights = {p: a for p, a in info["arrays"].items() if p.startswith("weights/")}
@@ -111,6 +118,8 @@ def show(
     out.print(table)
     if "plot" in info:
         out.print(f"plot written to {info['plot']}")
+    if info.get("plot_note"):
+        out.print(f"note: {info['plot_note']}")
 
 
 @app.command("verify")
@@ -180,11 +189,14 @@ def lineage_cmd(
 @app.command("export")
 def export_cmd(
     ref: Annotated[str, typer.Argument(help="An estimator or policy version.")],
-    folder: Annotated[Path, typer.Argument(help="Folder to write model.safetensors and config.json into.")],
+    folder: Annotated[
+        Path, typer.Argument(help="Folder to write model.safetensors, config.json and README.md into.")
+    ],
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
-    """Write a model as `model.safetensors` + `config.json` (the layout LeRobot users share).
+    """Write a model as a Hugging Face model folder: `from_pretrained` (or, for the RL policy,
+    `load_sac`) loads it without the store; README.md is its model card.
 
     Example: roboninja data export policy@latest my_policy/
     """
@@ -204,7 +216,7 @@ def import_cmd(
     data_dir: DataDir = None,
     json_out: JsonOut = False,
 ) -> None:
-    """Commit an exported model (`model.safetensors` + `config.json`) as a new version.
+    """Commit an exported model folder as a new version, keeping the export's lineage.
 
     Example: roboninja data import my_policy/
     """

@@ -2,9 +2,11 @@
 
 A committed `estimator` or `policy` version holds one array per state_dict tensor under
 `weights/` and the network's config in `attrs["architecture"]`; loading rebuilds the network
-from that config and copies the arrays in, so nothing is ever unpickled. For sharing, the same
-weights go out in the layout robot-learning users expect (LeRobot's): `model.safetensors` plus
-`config.json`, and come back in from it.
+from that config and copies the arrays in, so nothing is ever unpickled. For sharing, a version
+goes out as a Hugging Face model folder (`nets.hub`: `model.safetensors`, `config.json`, a
+`README.md` model card), which `UNet.from_pretrained`, `PolicyNet.from_pretrained` and, for the
+RL baseline, `rl.networks.load_sac` read without the store. Its config.json carries the
+version's lineage (refs and content hashes), so an import records where it came from.
 """
 
 from __future__ import annotations
@@ -21,20 +23,32 @@ from torch import nn
 from ninja_cli import __version__
 from ninja_cli.config import ImageConfig
 from ninja_cli.errors import CorruptDataError, InputFileError, NinjaError, SchemaError
+from ninja_cli.learning.nets.hub import (
+    CARD_FILE,
+    CONFIG_FILE,
+    PAPER_URL,
+    WEIGHTS_FILE,
+    check_config,
+    flatten,
+    read_config,
+    write_file,
+    write_json,
+    write_safetensors,
+)
 from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
 from ninja_cli.learning.nets.unet import UNet, UNetConfig
 from ninja_cli.store.commit import DatasetWriter
 from ninja_cli.store.hashing import values_digest
-from ninja_cli.store.store import Dataset
+from ninja_cli.store.store import Dataset, Store
 
 ARCHITECTURES: dict[str, tuple[type, type]] = {
     "unet": (UNet, UNetConfig),
     "policy_cnn": (PolicyNet, PolicyNetConfig),
 }
-RL_ARCHITECTURE = "sb3_sac"  # rebuilt by methods.rl, not here: plots and export take the others
+RL_ARCHITECTURE = "sb3_sac"  # built by rl.networks, imported only where needed: SB3 is heavy
 MODEL_KINDS = ("estimator", "policy")
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
+PRIOR_FILE = "prior.safetensors"  # an estimator's mean train mask, for `data show --plot` after import
+EXPORTED_ATTRS = ("image", "scene", "training", "kind", "metrics", "validation", "extra_cores", "precision")
 
 
 def architecture_of(net: nn.Module) -> dict[str, Any]:
@@ -56,12 +70,13 @@ def build(architecture: dict[str, Any]) -> nn.Module:
         raise SchemaError(f"architecture {name!r} has a bad config: {e}") from None
 
 
-def write_weights(w: DatasetWriter, net: nn.Module) -> None:
-    """One array per state_dict tensor, and the architecture and tensor names in attributes."""
+def write_weights(w: DatasetWriter, net: nn.Module, architecture: dict[str, Any] | None = None) -> None:
+    """One array per state_dict tensor, and the architecture and tensor names in attributes
+    (`architecture` for networks built outside `ARCHITECTURES`, the RL baseline's)."""
     state = net.state_dict()
     for name, tensor in state.items():
         w.array(f"weights/{name}", tensor.detach().cpu().numpy(), compress=False)
-    w.attrs.update(architecture=architecture_of(net), tensors=list(state))
+    w.attrs.update(architecture=architecture or architecture_of(net), tensors=list(state))
 
 
 def _load_state(net: nn.Module, state: dict[str, np.ndarray], where: str) -> nn.Module:
@@ -88,7 +103,8 @@ def load_network(ds: Dataset) -> nn.Module:
     attrs = ds.attrs
     if attrs["architecture"].get("name") == RL_ARCHITECTURE:
         raise NinjaError(
-            f"{ds.ref} is the RL baseline's SAC policy; it runs only as the rl method of `roboninja evaluate`"
+            f"{ds.ref} is the RL baseline's SAC policy; it runs as the rl method of `roboninja evaluate`, "
+            "or exported (`roboninja data export`) in stable-baselines3"
         )
     return _load_state(build(attrs["architecture"]), read_weights(ds), ds.ref)
 
@@ -151,48 +167,204 @@ def check_same_resolution(a: ImageConfig, b: ImageConfig, a_name: str, b_name: s
         )
 
 
-def export(ds: Dataset, folder: Path) -> list[Path]:
-    """Write `model.safetensors` + `config.json` for a model version; returns the two paths."""
-    from safetensors.torch import save_file
+def _fresh(architecture: dict[str, Any]) -> nn.Module:
+    """An untrained network of any stored architecture, the RL baseline's SAC policy included."""
+    if architecture.get("name") == RL_ARCHITECTURE:
+        from ninja_cli.learning.rl.networks import build_policy, config_from
 
-    net = load_network(ds)
+        try:
+            return build_policy(config_from(architecture))
+        except (KeyError, TypeError, ValueError) as e:
+            raise SchemaError(f"architecture {RL_ARCHITECTURE!r} has a bad config: {e}") from None
+    return build(architecture)
+
+
+def _hub_config(net: nn.Module, architecture: dict[str, Any]) -> dict[str, Any]:
+    if architecture["name"] == RL_ARCHITECTURE:
+        from ninja_cli.learning.rl.networks import config_from, hub_config
+
+        return hub_config(config_from(architecture))
+    return net.hub_config()
+
+
+def export(ds: Dataset, folder: Path) -> list[Path]:
+    """Write a model version as a Hugging Face model folder; returns the files written.
+
+    Besides the weights, the features and the input constants (`nets.hub`), config.json keeps the
+    version's training record, loss history and lineage (`source`: its ref, content hash and
+    parents' tree), and README.md says the same to a reader."""
+    from ninja_cli.store.inspect import lineage
+
+    if ds.kind not in MODEL_KINDS:
+        raise NinjaError(f"{ds.ref} is a '{ds.kind}' dataset, not a model ({', '.join(MODEL_KINDS)})")
     attrs = ds.attrs
+    net = _load_state(_fresh(attrs["architecture"]), read_weights(ds), ds.ref)
+    tree = lineage(Store(ds.path.parent.parent), ds)
+    config = {
+        **_hub_config(net, attrs["architecture"]),
+        "roboninja_version": __version__,
+        "source": {
+            "ref": ds.ref,
+            "content_hash": ds.content_hash,
+            "stage": attrs["stage"],
+            "parents": tree["parents"],
+        },
+        **{k: attrs[k] for k in EXPORTED_ATTRS if k in attrs},
+        "history": {
+            name: ds.group[f"history/{name}"][...].tolist()
+            for name in ("train_loss", "val_loss")
+            if f"history/{name}" in ds.group
+        },
+    }
+    if attrs["architecture"]["name"] == RL_ARCHITECTURE:
+        config["sac"] = attrs["params"].get("sac", {})
     try:
         folder.mkdir(parents=True, exist_ok=True)
+        written = [folder / WEIGHTS_FILE, folder / CONFIG_FILE, folder / CARD_FILE]
+        write_safetensors(net.state_dict(), written[0])
+        write_json(config, written[1])
+        write_file(written[2], model_card(config))
+        if "prior/p_core" in ds.group and ds.group["prior/p_core"].size:
+            written.append(folder / PRIOR_FILE)
+            write_safetensors({"p_core": torch.as_tensor(ds.group["prior/p_core"][...])}, written[-1])
     except OSError as e:
-        raise NinjaError(f"cannot create {folder}: {e.strerror}") from None
-    weights = folder / WEIGHTS_FILE
-    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(weights))
-    keep = ("architecture", "image", "scene", "training", "kind", "metrics", "validation", "extra_cores")
-    config = {
-        "type": ds.kind,
-        "roboninja_version": __version__,
-        "source": {"ref": ds.ref, "content_hash": ds.content_hash},
-        **{k: attrs[k] for k in keep if k in attrs},
-    }
-    path = folder / CONFIG_FILE
-    path.write_text(json.dumps(config, indent=2))
-    return [weights, path]
+        raise NinjaError(f"cannot write the export to {folder}: {e.strerror}") from None
+    return written
+
+
+def _lineage_lines(node: dict[str, Any], depth: int = 0) -> list[str]:
+    lines = []
+    for parent in node.get("parents", []):
+        note = f" ({parent['error']})" if parent.get("error") else ""
+        lines.append(
+            f"{'  ' * depth}- `{parent['ref']}` ({parent.get('stage', '?')}), content hash `{parent['hash']}`{note}"
+        )
+        lines += _lineage_lines(parent, depth + 1)
+    return lines
+
+
+LOAD_SNIPPETS = {
+    "unet": """from ninja_cli.learning.nets.unet import UNet
+
+net = UNet.from_pretrained("{folder}")  # checks config.json's input constants
+p_core = torch.sigmoid(net(collision_map))  # (B, 1, R, R) → P(core); core where ≥ 1 − core_threshold""",
+    "policy_cnn": """from ninja_cli.learning.nets.policy import PolicyNet
+
+net = PolicyNet.from_pretrained("{folder}")  # checks config.json's input constants
+theta_k, theta_v = net(images).unbind(1)  # (B, 3, R, R) [distance, knife, tolerance] → radians""",
+    RL_ARCHITECTURE: """from ninja_cli.learning.rl.networks import load_sac
+
+model = load_sac("{folder}")  # a fresh stable-baselines3 SAC; load_sac(folder, env) to train on
+action, _ = model.predict(observation, deterministic=True)  # (3, r, r) → [-1, 1]²; × action_scale = rad""",
+}
+
+
+def model_card(config: dict[str, Any]) -> str:
+    """The README.md of an export: what it is, what it was trained on, how well it did, how to load it."""
+    source, name = config["source"], config["architecture"]
+    what = {"unet": "RoboNinja state estimator (U-Net): collision map → P(core)"}.get(
+        name, f"RoboNinja cutting policy ({config.get('kind', '?')}): images → (θ_k, θ_v)"
+    )
+    scores = {k: config[k] for k in ("metrics", "validation") if k in config}
+    folder = "path/to/this/folder"  # or, after `push_to_hub`, the repository's id
+    return "\n".join(
+        [
+            "---",
+            "library_name: roboninja",
+            "license: mit",
+            "tags:",
+            *(f"- {t}" for t in ("robotics", "roboninja", "model_hub_mixin", "pytorch_model_hub_mixin")),
+            "---",
+            "",
+            f"# {source['ref']}: {what}",
+            "",
+            f"Exported by roboninja {config['roboninja_version']} from `{source['ref']}` "
+            f"(stage {source['stage']}, content hash `{source['content_hash']}`), a rebuild of "
+            f"[RoboNinja (RSS 2023)]({PAPER_URL}). Architecture `{name}`, "
+            f"trained on {config['image']['resolution']} px images.",
+            "",
+            "## Training data (lineage)",
+            "",
+            *(_lineage_lines(source) or ["- none recorded"]),
+            "",
+            "## Inputs",
+            "",
+            "Made with these constants; loading checks them (`input_constants` in config.json):",
+            "",
+            "```json",
+            json.dumps(config["input_constants"], indent=2),
+            "```",
+            "",
+            "## Metrics",
+            "",
+            "| metric | value |",
+            "|---|---|",
+            *(
+                f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
+                for k, v in flatten(scores).items()
+            ),
+            "",
+            "## How to load",
+            "",
+            "With roboninja installed (`pip install .` in its repository; torch, safetensors, huggingface_hub "
+            "and stable-baselines3 come with it):",
+            "",
+            "```python",
+            LOAD_SNIPPETS[name].format(folder=folder),
+            "```",
+            "",
+            "`roboninja data import FOLDER` commits it to a roboninja store again, with this lineage.",
+            "",
+        ]
+    )
+
+
+def export_architecture(config: dict[str, Any]) -> dict[str, Any] | None:
+    """The stored `architecture` attribute of an export's config, either layout; None if neither."""
+    architecture = config.get("architecture")
+    # exports before roboninja_kind: {"type": kind, "architecture": {"name": …, "config": …}}
+    if isinstance(architecture, dict):
+        return architecture
+    if isinstance(architecture, str) and isinstance(config.get("config"), dict):
+        return {"name": architecture, "config": config["config"]}
+    return None
+
+
+def export_kind(config: dict[str, Any]) -> str | None:
+    return config.get("roboninja_kind", config.get("type"))
 
 
 def read_export(folder: Path) -> tuple[dict[str, Any], nn.Module]:
-    """(config, network) from an exported folder; one-line errors for anything missing or foreign."""
+    """(config, network) from an exported folder; one-line errors for anything missing or foreign.
+
+    Both layouts load: `roboninja_kind` with checked input constants, and the older `type`."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
+    config = read_config(folder)
     config_path, weights = folder / CONFIG_FILE, folder / WEIGHTS_FILE
-    for path in (config_path, weights):
-        if not path.is_file():
-            raise InputFileError(f"{folder}: no {path.name} (export one with `roboninja data export`)")
-    try:
-        config = json.loads(config_path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputFileError(f"{config_path}: not readable JSON ({e})") from None
-    if config.get("type") not in MODEL_KINDS or "architecture" not in config:
+    if not weights.is_file():
+        raise InputFileError(f"{folder}: no {WEIGHTS_FILE} (export one with `roboninja data export`)")
+    architecture = export_architecture(config)
+    if export_kind(config) not in MODEL_KINDS or architecture is None:
         raise InputFileError(f"{config_path}: not a roboninja estimator or policy config")
+    if "roboninja_kind" in config:
+        check_config(config, config["roboninja_kind"], architecture["name"], str(config_path))
     try:
         state = {k: v.numpy() for k, v in load_file(str(weights)).items()}
     except (SafetensorError, OSError) as e:
         raise InputFileError(f"{weights}: not a readable safetensors file ({e})") from None
-    net = _load_state(build(config["architecture"]), state, str(weights))
-    return config, net
+    return config, _load_state(_fresh(architecture), state, str(weights))
+
+
+def read_prior(folder: Path) -> np.ndarray:
+    """An exported estimator's mean train mask, or an empty one where the export has none."""
+    from safetensors.numpy import load_file
+
+    path = folder / PRIOR_FILE
+    if not path.is_file():
+        return np.zeros((0, 0), np.float32)
+    try:
+        return load_file(str(path))["p_core"].astype(np.float32)
+    except Exception as e:  # safetensors raises its own error or KeyError for a foreign file
+        raise InputFileError(f"{path}: not a roboninja prior ({type(e).__name__})") from None

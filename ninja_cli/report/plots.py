@@ -27,7 +27,52 @@ def parent_cores(ds: Dataset) -> CoreSet | None:
         deeper = parent_cores(found)
         if deeper is not None:
             return deeper
+    return _exported_cores(store, ds.attrs.get("exported_from", {}))
+
+
+def _exported_cores(store: Store, node: dict) -> CoreSet | None:
+    """An imported model's cores, found by the content hash its export recorded."""
+    for parent in node.get("parents", []):
+        if parent["ref"].startswith("cores@"):
+            try:
+                return CoreSet(store.open(Ref("cores", hash_prefix=parent["hash"])))
+            except NinjaError:
+                continue
+        deeper = _exported_cores(store, parent)
+        if deeper is not None:
+            return deeper
     return None
+
+
+def missing_cores(ds: Dataset) -> str | None:
+    """One line on what `--plot` of a model left out, or None when its cores are in this store."""
+    if ds.kind not in ("estimator", "policy") or parent_cores(ds) is not None:
+        return None
+    source = ds.attrs.get("exported_from")
+    where = f" (it was exported from {source['ref']} of another store)" if source else ""
+    return f"{ds.ref}: the cores it was made from are not in this store{where}; drew its loss history only"
+
+
+def _loss_history(ds: Dataset, path: Path) -> Path:
+    """What a model without its cores can still show: its loss curves."""
+    import matplotlib.pyplot as plt  # headless: cores_plot chose the Agg backend on import
+
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    for name in ("train_loss", "val_loss"):
+        values = ds.group[f"history/{name}"][...] if f"history/{name}" in ds.group else []
+        if len(values):
+            ax.plot(range(1, len(values) + 1), values, "-o", ms=3, label=name.replace("_", " "))
+    if ax.lines:
+        ax.set_yscale("log")
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no loss history recorded", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("epoch" if ds.attrs.get("kind") != "rl" else "hundredth of the training steps")
+    ax.set_title(f"{ds.ref}: loss (its cores are not in this store)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
 
 def _demos(ds: Dataset, path: Path) -> Path:
@@ -37,9 +82,7 @@ def _demos(ds: Dataset, path: Path) -> Path:
 def _needs_cores(draw: Callable[[Dataset, CoreSet, Path], Path]) -> Callable[[Dataset, Path], Path]:
     def plot(ds: Dataset, path: Path) -> Path:
         cores = parent_cores(ds)
-        if cores is None:
-            raise NinjaError(f"{ds.ref}: the cores it was made from are not in this store; cannot draw it")
-        return draw(ds, cores, path)
+        return _loss_history(ds, path) if cores is None else draw(ds, cores, path)
 
     return plot
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ninja_cli.learning.nets.hub import HubMixin
 from ninja_cli.learning.nets.layers import conv_bn_relu, down, widths
 
 
@@ -41,7 +42,12 @@ class PolicyNetConfig:
             raise ValueError(f"policy resolution must be a power of two ≥ 16, got {self.resolution}")
 
 
-class PolicyNet(nn.Module):
+class PolicyNet(nn.Module, HubMixin):
+    """`PolicyNet.from_pretrained(dir)` loads an exported adaptive or non-adaptive policy (`nets.hub`)."""
+
+    roboninja_kind = "policy"
+    architecture_name = "policy_cnn"
+
     def __init__(self, config: PolicyNetConfig) -> None:
         super().__init__()
         self.config = config

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ninja_cli.learning.nets.hub import HubMixin
 from ninja_cli.learning.nets.layers import conv_bn_relu, double_conv, down, widths
 
 
@@ -47,8 +48,12 @@ class _Up(nn.Module):
         return self.conv(torch.cat([skip, x], 1))
 
 
-class UNet(nn.Module):
-    """(B, 1, R, R) collision map → (B, 1, R, R) logits of P(core)."""
+class UNet(nn.Module, HubMixin):
+    """(B, 1, R, R) collision map → (B, 1, R, R) logits of P(core). `UNet.from_pretrained(dir)`
+    loads an exported estimator (`nets.hub`)."""
+
+    roboninja_kind = "estimator"
+    architecture_name = "unet"
 
     def __init__(self, config: UNetConfig) -> None:
         super().__init__()

@@ -11,7 +11,8 @@ with SAC's replay data.
 
 The architecture is stored as plain data (`SACNetConfig`), so a committed policy is rebuilt
 from its attributes and one array per `SACPolicy.state_dict()` tensor, never from SB3's
-cloudpickled zip.
+cloudpickled zip. `roboninja data export` writes the same tensors as `model.safetensors` beside
+a config.json (`hub_config`), and `load_sac` puts them into a fresh SB3 `SAC`.
 """
 
 from __future__ import annotations
@@ -19,11 +20,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
+import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
+from stable_baselines3 import SAC
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
@@ -31,10 +35,21 @@ from torch import nn
 from ninja_cli import images
 from ninja_cli.config import ImageConfig
 from ninja_cli.datasets.models import RL_ARCHITECTURE as ARCHITECTURE
-from ninja_cli.errors import NinjaError
+from ninja_cli.errors import InputFileError, NinjaError
+from ninja_cli.learning.nets.hub import CONFIG_FILE, WEIGHTS_FILE, check_config, input_constants, read_config
 from ninja_cli.learning.nets.layers import widths
 
 ACTION_SCALE = math.pi / 2  # a ∈ [−1, 1]² ↦ (θ_k, θ_v) = a·π/2: the demos' range (trajopt's 1.57)
+SAC_ARGUMENTS = (  # the RLSettings that are SB3 SAC's own keyword arguments
+    "learning_rate",
+    "buffer_size",
+    "learning_starts",
+    "batch_size",
+    "tau",
+    "gamma",
+    "train_freq",
+    "gradient_steps",
+)
 
 
 @dataclass(frozen=True)
@@ -117,6 +132,73 @@ def build_policy(config: SACNetConfig) -> SACPolicy:
     return SACPolicy(
         observation_space(config.resolution), action_space(), lambda _: 0.0, **policy_kwargs(config)
     )
+
+
+def hub_config(config: SACNetConfig) -> dict[str, Any]:
+    """The config.json of an exported RL policy, without the store's lineage (`models.export`)."""
+    r = config.resolution
+    return {
+        "roboninja_kind": "policy",
+        "architecture": ARCHITECTURE,
+        "config": asdict(config),
+        "input_constants": input_constants(),
+        "input_features": {
+            "observation": {
+                "shape": [3, r, r],
+                "dtype": "float32",
+                "channels": [
+                    "signed distance to the estimated core mask in image widths, clipped to ±distance_clip",
+                    "knife image (knife_image)",
+                    "tolerance image: always 0 (the RL baseline has no tolerance input)",
+                ],
+            }
+        },
+        "output_features": {
+            "action": {"shape": [2], "dtype": "float32", "names": ["theta_k", "theta_v"], "range": [-1, 1]}
+        },
+        "action_scale": ACTION_SCALE,
+        "sb3": {"algorithm": "SAC", "policy": "SACPolicy", "extractor": f"{__name__}.ImageExtractor"},
+    }
+
+
+class SpacesOnly(gymnasium.Env):
+    """An env that only declares the policy's spaces: SB3 builds a SAC from an env, and acting on
+    observations made elsewhere needs nothing more from it."""
+
+    def __init__(self, resolution: int) -> None:
+        super().__init__()
+        self.observation_space = observation_space(resolution)
+        self.action_space = action_space()
+
+
+def load_sac(folder: Path | str, env: gymnasium.Env | None = None, **sac_kwargs: Any) -> SAC:
+    """A fresh stable-baselines3 `SAC` holding an exported RL policy's weights (actor, critics and
+    target critics), its input constants checked. `model.predict(obs, deterministic=True)` acts:
+    obs (3, r, r) float32, action in [−1, 1]², times `ACTION_SCALE` = (θ_k, θ_v) in radians.
+
+    Without `env` the model gets `SpacesOnly` and a replay buffer of one, enough to act; pass an
+    env with the same spaces to train on. SAC's keyword arguments default to the exported
+    training's (config.json's `sac`) and `sac_kwargs` override them."""
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    config = read_config(folder)
+    check_config(config, "policy", ARCHITECTURE, str(folder / CONFIG_FILE))
+    try:
+        net = config_from(config)
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputFileError(f"{folder / CONFIG_FILE}: a bad SAC network config ({e})") from None
+    kwargs = {k: v for k, v in config.get("sac", {}).items() if k in SAC_ARGUMENTS}
+    if env is None:
+        env, kwargs["buffer_size"], kwargs["learning_starts"] = SpacesOnly(net.resolution), 1, 0
+    model = SAC(SACPolicy, env, policy_kwargs=policy_kwargs(net), **(kwargs | sac_kwargs))
+    try:
+        state = load_file(str(folder / WEIGHTS_FILE))
+        model.policy.load_state_dict(state)
+    except (OSError, RuntimeError) as e:
+        raise InputFileError(f"{folder / WEIGHTS_FILE}: not this policy's weights ({e})") from None
+    model.policy.set_training_mode(False)
+    return model
 
 
 def resolution_for(image: ImageConfig, most: int) -> int:
