@@ -19,21 +19,25 @@ import contextlib
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 
+from ninja_cli.hardware.protocol import write_key
 from ninja_cli.hardware.sensor import SensorClient, SensorConfig
 
 SERVER = """
 import sys
+from ninja_cli.hardware.protocol import read_key
 from ninja_cli.hardware.server import SensorServer
 from ninja_cli.hardware.sources import SyntheticSource
-rate = float(sys.argv[1])
+rate, key = float(sys.argv[1]), read_key(sys.argv[2])
 source = SyntheticSource(rate=rate, contact_every_s=0.1, contact_s=0.04, contact_level=900_000)
-server = SensorServer(source, port=0, rate=rate, host="127.0.0.1")
+server = SensorServer(source, key, port=0, rate=rate, host="127.0.0.1")
 print(server.address[1], flush=True)
 server.serve_forever()
 """
@@ -78,10 +82,10 @@ def ping_pong_one_way(n: int = 2000) -> np.ndarray:
             proc.kill()
 
 
-def collision_latencies(bumps: int, rate: float) -> tuple[np.ndarray, dict]:
+def collision_latencies(bumps: int, rate: float, key_file: Path) -> tuple[np.ndarray, dict]:
     """Seconds from the triggering sample's server timestamp to the client's collision_time."""
-    proc, port = _spawn(SERVER, str(rate))
-    config = SensorConfig(port=port, threshold=400_000.0)
+    proc, port = _spawn(SERVER, str(rate), str(key_file))
+    config = SensorConfig(port=port, threshold=400_000.0, key_file=str(key_file))
     latencies = []
     try:
         with SensorClient(config) as client:
@@ -101,7 +105,11 @@ def collision_latencies(bumps: int, rate: float) -> tuple[np.ndarray, dict]:
     finally:
         proc.terminate()
         proc.wait(5)
-    return np.array(latencies), {"dropped": stats.dropped, "invalid": stats.invalid, "rate_hz": stats.rate_hz}
+    return np.array(latencies), {
+        "dropped": stats.dropped,
+        "rejected": stats.rejected,
+        "rate_hz": stats.rate_hz,
+    }
 
 
 @contextlib.contextmanager
@@ -134,8 +142,10 @@ def main() -> None:
     if args.switch_interval is not None:
         sys.setswitchinterval(args.switch_interval)
     reference = ping_pong_one_way()
-    with busy_thread(args.busy):
-        latency, link = collision_latencies(args.bumps, args.rate)
+    with tempfile.TemporaryDirectory() as tmp, busy_thread(args.busy):
+        key_file = Path(tmp) / "sensor.key"
+        write_key(key_file)
+        latency, link = collision_latencies(args.bumps, args.rate, key_file)
     ref_ms = 1e3 * float(np.median(reference))
     med, p99, worst = (
         1e3 * float(x) for x in (np.median(latency), np.percentile(latency, 99), latency.max())
@@ -145,7 +155,7 @@ def main() -> None:
     print(f"sensor latency on loopback: {len(latency)} bumps at {args.rate:g} Hz, server in its own process")
     print(f"  client process: {busy}")
     print(f"  sample read -> collision flag: median {med:.3f} ms, p99 {p99:.3f} ms, max {worst:.3f} ms")
-    print(f"  {verdict} the bar (max <= 5 ms); link: {link['dropped']} dropped, {link['invalid']} invalid")
+    print(f"  {verdict} the bar (max <= 5 ms); link: {link['dropped']} dropped, {link['rejected']} rejected")
     print(f"  reference, bare UDP ping-pong round trip / 2: median {ref_ms:.3f} ms ({len(reference)} pings)")
     print(f"  ratio (median latency / reference): {med / ref_ms:.2f}")
 

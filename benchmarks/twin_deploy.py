@@ -16,6 +16,7 @@ import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,17 +40,22 @@ def main() -> None:
     parser.add_argument("--method", default="roboninja")
     args = parser.parse_args()
     data = ["--data-dir", str(args.data_dir)]
-    server = subprocess.Popen(
-        [ROBONINJA, "sensor", "serve", "--source", "twin", "--host", "127.0.0.1"], stderr=subprocess.DEVNULL
-    )
-    try:
-        time.sleep(1.0)
-        t0 = time.perf_counter()
-        twin = _json(["deploy", "--robot", "sim", "--split", args.split, "--method", args.method, *data])
-        twin_s = time.perf_counter() - t0
-    finally:
-        server.send_signal(signal.SIGTERM)
-        server.wait(10)
+    with tempfile.TemporaryDirectory() as tmp:
+        key = str(Path(tmp) / "sensor.key")
+        _json(["sensor", "keygen", "--out", key])
+        server = subprocess.Popen(
+            [ROBONINJA, "sensor", "serve", "--source", "twin", "--host", "127.0.0.1", "--key-file", key],
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            time.sleep(1.0)
+            t0 = time.perf_counter()
+            deploy = ["deploy", "--robot", "sim", "--split", args.split, "--method", args.method]
+            twin = _json([*deploy, "--sensor-key-file", key, *data])
+            twin_s = time.perf_counter() - t0
+        finally:
+            server.send_signal(signal.SIGTERM)
+            server.wait(10)
     t0 = time.perf_counter()
     evaluation = _json(
         ["evaluate", "--env", "geometric", "--methods", args.method, "--split", args.split, *data]

@@ -8,6 +8,13 @@ tick, the collision events, the estimator's masks and the tolerance, and the pap
 metrics. Whatever ends a run — the policy finished, the sensor went silent, an exception in
 the policy or the estimator — the robot is stopped first, then the cuts made so far are
 committed with the reason, then the error is reported.
+
+Resumable like evaluate: each finished cut is saved at once as a part of a run area
+(`ninja_cli.store.runs.RunDir`) keyed by everything that determines the cuts (robot, world,
+method, models, cores, angles, config, loop, precision), so a deploy killed outright (SIGKILL,
+a power cut: nothing gets to commit) loses only the cut in progress: the same command again
+reuses the finished cuts, makes the rest, and commits all of them as one `runs` version, the
+same as an uninterrupted run. The area is removed once a run has committed every cut.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import torch
 from ninja_cli import kinematics
 from ninja_cli.config import SceneConfig, to_params
 from ninja_cli.datasets.coreset import CoreSet
-from ninja_cli.datasets.episodes import write_episodes
+from ninja_cli.datasets.episodes import episode_arrays, episode_from, write_episodes
 from ninja_cli.datasets.models import image_of, network_from_payload, network_payload
 from ninja_cli.errors import ConfigError, NinjaError
 from ninja_cli.evaluation.closed_loop import OUTCOMES, ClosedLoop, Episode, LoopConfig, estimator_fn
@@ -33,6 +40,7 @@ from ninja_cli.evaluation.factory import build_method, method_payload, resolve_m
 from ninja_cli.hardware.calibration import DeployConfig, Transform, Workspace
 from ninja_cli.learning.nets.precision import Precision, resolve
 from ninja_cli.store import Store, writer
+from ninja_cli.store.runs import RunDir
 
 ROBOTS = ("sim", "ur5")
 WORLDS = ("geometric", "mpm")
@@ -73,6 +81,7 @@ class DeploySummary:
     stop_reason: str
     cuts: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    resumed: int = 0  # cuts reused from the parts of an interrupted run with the same identity
 
 
 def parse_angles(text: str) -> list[float]:
@@ -242,42 +251,59 @@ def run(
         from ninja_cli.evaluation.envs.mpm import MpmEnv
 
         world_env = MpmEnv.from_preset(scene, Preset.quick, 1)
+    run_dir = RunDir(
+        store,
+        "deploy",
+        _identity(robot, world, method, models, cores, chosen, angles, config, loop, used, scene),
+    )
+    done = run_dir.done()
+    plan = [(c, contour, a) for c, contour in zip(chosen, contours, strict=True) for a in angles]
     controller = controller_factory()
     cuts: list[Cut] = []
+    resumed = 0
+    started = False
     failure: str | None = None
     threads = torch.get_num_threads()
     # leave a core to the control loop: with every core in torch's pool, a policy step starved the
     # servo loop of the twin for up to 82 ms (10 ticks) on a 2-core machine
     torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
     try:
-        controller.start()
-        for core_index, contour in zip(chosen, contours, strict=True):
-            for angle in angles:
-                env = RobotEnv(controller, config, scene, angle, world_env, twin=robot == "sim")
-                closed = ClosedLoop(the_method, env, estimate, [contour], scene, loop)
-                reason = ""
-                label = f"core {core_index} at {angle:+g}°"
-                try:
-                    closed.run(None if on_move is None else lambda moves, _done, at=label: on_move(at, moves))
-                except RobotStop as e:
-                    reason = e.reason
-                except KeyboardInterrupt:
-                    controller.stop("interrupted (Ctrl-C)")
-                    reason = "interrupted (Ctrl-C)"
-                except Exception as e:  # the policy, the estimator or the env failed: stop first
-                    controller.stop(f"error: {e}")
-                    reason = f"error: {type(e).__name__}: {e}"
-                episode = closed.episodes(unfinished="stopped")[0] if closed.states else None
-                if episode is not None:
-                    reason = reason or episode.outcome
-                    cuts.append(_cut(core_index, angle, episode, reason, contour, scene, env, controller))
-                if episode is None or episode.outcome == "stopped":
-                    failure = reason
-                    break
-                if episode.outcome == "complete":  # after the cut is kept: a stop here loses nothing
-                    _retreat(controller, env, config, angle)
-            if failure:
+        for n, (core_index, contour, angle) in enumerate(plan):
+            key = f"cut{n:04d}"
+            if key in done:
+                cuts.append(_load_cut(run_dir, key))
+                resumed += 1
+                continue
+            if not started:  # at the first cut to make: a run whose cuts were all saved moves nothing
+                controller.start()
+                started = True
+            env = RobotEnv(controller, config, scene, angle, world_env, twin=robot == "sim")
+            closed = ClosedLoop(the_method, env, estimate, [contour], scene, loop)
+            reason = ""
+            label = f"core {core_index} at {angle:+g}°"
+            try:
+                closed.run(None if on_move is None else lambda moves, _done, at=label: on_move(at, moves))
+            except RobotStop as e:
+                reason = e.reason
+            except KeyboardInterrupt:
+                reason = "interrupted (Ctrl-C)"
+                controller.stop(reason)
+            except NinjaError as e:  # the controller refused or gave up on a move: its message says why
+                reason = str(e)
+                controller.stop(reason)
+            except Exception as e:  # the policy, the estimator or the env failed: stop first
+                reason = f"{type(e).__name__}: {e}"
+                controller.stop(reason)
+            episode = closed.episodes(unfinished="stopped")[0] if closed.states else None
+            if episode is not None:
+                reason = reason or episode.outcome
+                cuts.append(_cut(core_index, angle, episode, reason, contour, scene, env, controller))
+            if episode is None or episode.outcome == "stopped":
+                failure = reason
                 break
+            _save_cut(run_dir, key, cuts[-1])  # before the retreat: a stop or a kill there loses nothing
+            if episode.outcome == "complete":
+                _retreat(controller, env, config, angle)
     except NinjaError as e:  # the controller could not start or refused a move
         failure = str(e)
     finally:
@@ -287,6 +313,9 @@ def run(
         store, robot, world, config, cuts, models, cores, chosen, angles, loop, image, scene, method, used
     )
     summary.seconds = time.perf_counter() - t0
+    summary.resumed = resumed
+    if failure is None or not run_dir.done():  # committed in full, or nothing a rerun could reuse
+        run_dir.remove()
     if failure:
         summary.stop_reason = failure
         raise DeployStopped(failure, summary)
@@ -300,6 +329,56 @@ class DeployStopped(NinjaError):
         where = f"; the run is saved as {summary.ref}" if summary.ref else "; no cut had started"
         super().__init__(f"deploy stopped: {reason}{where}")
         self.summary = summary
+
+
+_ADDRESSES = {"robot": ("ip",), "sensor": ("host", "port", "key_file"), "twin": ("force_host", "force_port")}
+
+
+def _identity(robot, world, method, models, cores, chosen, angles, config, loop, precision, scene) -> dict:
+    """What determines a run's cuts, which its parts must share to be reused. The config's addresses
+    and key file are left out: a sensor server restarted on another port makes the same cuts."""
+    settings = config.to_dict()
+    for section, keys in _ADDRESSES.items():
+        settings[section] = {k: v for k, v in settings[section].items() if k not in keys}
+    return {
+        "robot": robot,
+        "world": world if robot == "sim" else None,
+        "method": method,
+        "models": [models.estimator.as_parent(), *(ds.as_parent() for ds in models.policies.values())],
+        "cores": cores.dataset.as_parent() if cores is not None else None,
+        "chosen": chosen,
+        "angles": angles,
+        "config": settings,
+        "loop": to_params(loop),
+        "precision": precision.value,
+        "scene": to_params(scene),
+    }
+
+
+def _save_cut(run_dir: RunDir, key: str, cut: Cut) -> None:
+    """One finished cut as a run part (written atomically: a kill mid-write leaves no part)."""
+    log = {k: v for k, v in cut.log.items() if k != "events"}
+    arrays = {f"episode_{k}": v for k, v in episode_arrays(cut.episode).items()} | cut.moves | log
+    arrays["metrics"] = np.array([cut.metrics[k] for k in METRIC_NAMES], np.float64)
+    meta = {
+        "core_index": cut.core_index,
+        "angle": cut.angle,
+        "reason": cut.reason,
+        "events": [[float(t), str(k), str(d)] for t, k, d in cut.log.get("events", [])],
+    }
+    run_dir.save_part(key, arrays, meta)
+
+
+def _load_cut(run_dir: RunDir, key: str) -> Cut:
+    arrays, meta = run_dir.load_part(key)
+    episode = episode_from(
+        {k.removeprefix("episode_"): v for k, v in arrays.items() if k.startswith("episode_")}
+    )
+    moves = {k: v for k, v in arrays.items() if k.startswith("move_")}
+    log: dict[str, Any] = {k: v for k, v in arrays.items() if k.startswith(("tick_", "sensor_"))}
+    log["events"] = [(t, kind, detail) for t, kind, detail in meta["events"]]
+    metrics = dict(zip(METRIC_NAMES, arrays["metrics"].tolist(), strict=True))
+    return Cut(meta["core_index"], meta["angle"], episode, meta["reason"], metrics, moves, log)
 
 
 def _retreat(controller: Any, env: Any, config: DeployConfig, angle: float) -> None:

@@ -93,6 +93,7 @@ CASES: list[tuple[str, ...]] = [
     ("sensor", "listen", "--port", "70000"),
     ("sensor", "calibrate", "--seconds", "0"),
     ("sensor", "calibrate", "--phases", "bogus"),
+    ("sensor", "keygen", "--out", BAD),
 ]
 
 

@@ -1,5 +1,6 @@
 """The deploy path: the digital twin end to end through a separate `sensor serve --source twin`,
-the stop path (sensor server killed mid-cut, exceptions in the policy), the dry run."""
+the stop path (sensor server killed mid-cut, exceptions in the policy, a move given up on), a
+killed deploy resumed, the twin on a loaded machine, the dry run and contradictory options."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,6 +20,7 @@ import pytest
 
 from ninja_cli.evaluation.closed_loop import LoopConfig
 from ninja_cli.hardware.calibration import load_config
+from ninja_cli.hardware.protocol import write_key
 from ninja_cli.store import Store
 from stages import deploy
 
@@ -39,9 +42,12 @@ def store(trained, tmp_path: Path) -> Store:
 
 
 @pytest.fixture()
-def twin(tmp_path: Path):
-    """A `sensor serve --source twin` process on loopback, and a fast twin config pointing at it."""
+def twin(tmp_path: Path, request):
+    """A `sensor serve --source twin` process on loopback, and a fast twin config pointing at it
+    (at 400 Hz, or the rate an indirect parametrization gives)."""
     port, force_port = _free_port(), _free_port()
+    key = tmp_path / "sensor.key"
+    write_key(key)
     server = subprocess.Popen(
         [
             ROBONINJA,
@@ -56,7 +62,9 @@ def twin(tmp_path: Path):
             "--twin-port",
             str(force_port),
             "--rate",
-            "400",
+            str(getattr(request, "param", 400)),
+            "--key-file",
+            str(key),
         ],
         stderr=subprocess.PIPE,
         text=True,
@@ -64,7 +72,7 @@ def twin(tmp_path: Path):
     config = tmp_path / "twin.toml"
     config.write_text(
         "[robot]\nstep_duration = 0.03\nreset_duration = 0.1\n"
-        f'[sensor]\nhost = "127.0.0.1"\nport = {port}\n'
+        f'[sensor]\nhost = "127.0.0.1"\nport = {port}\nkey_file = "{key}"\n'
         f"[twin]\nforce_port = {force_port}\n"
     )
     try:
@@ -160,6 +168,126 @@ def test_sensor_server_killed_mid_cut_stops_within_300_ms(store: Store, twin) ->
     assert stops[0] - killed[0] <= 0.3
     assert group.attrs["stop_reasons"][0] == summary.stop_reason
     assert group["data/move"].shape[0] >= 5  # the moves before the kill are kept
+
+
+def _deploy_command(store: Store, config_path: Path, *args: str) -> list[str]:
+    return [
+        ROBONINJA,
+        "deploy",
+        "--robot",
+        "sim",
+        "--config",
+        str(config_path),
+        "--data-dir",
+        str(store.root),
+        *args,
+    ]
+
+
+def _contact_free(config_path: Path) -> Path:
+    """The twin's config with a core that gives way (a spring far below the threshold, and far from
+    the ADC's limit): no collision, so the policy's cuts do not depend on when a sample lands, and
+    two runs make the same cuts."""
+    text = config_path.read_text()
+    assert "[twin]\n" in text
+    free = config_path.with_name("contact-free.toml")
+    free.write_text(text.replace("[twin]\n", "[twin]\ncore_stiffness_n_per_mm = 0.001\n"))
+    return free
+
+
+def test_a_killed_deploy_keeps_its_finished_cuts_and_resumes(store: Store, twin) -> None:
+    _, config_path = twin
+    command = _deploy_command(
+        store, _contact_free(config_path), "--index", "0,1", "--max-moves", "40", "--json"
+    )
+    killed = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    runs = store.root / ".runs"
+    deadline = time.monotonic() + 120
+    while (
+        not list(runs.glob("deploy-*/cut0000.npz")) and killed.poll() is None and time.monotonic() < deadline
+    ):
+        time.sleep(0.02)
+    killed.kill()
+    _, stderr = killed.communicate(timeout=30)
+    assert killed.returncode == -signal.SIGKILL, stderr[-3000:]
+    (part,) = runs.glob("deploy-*/cut0000.npz")
+    assert store.versions("runs") == [] and not list(runs.glob("deploy-*/cut0001.npz"))
+    t_killed = time.time()
+
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert json.loads(resumed.stdout)["resumed"] == 1
+    assert not part.parent.exists()  # committed in full: nothing left to resume
+    fresh = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert fresh.returncode == 0, fresh.stderr[-3000:]
+    assert json.loads(fresh.stdout)["resumed"] == 0
+    (a, b) = (store.open(ref, expect_kind="runs").group for ref in ("runs@v1", "runs@v2"))
+    ends = a["meta/tick_ends"][:]
+    assert (a["tick/t"][: ends[0]] < t_killed).all() and (a["tick/t"][ends[0] :] > t_killed).all()
+    timing = {"data/t_start", "data/t_end", "data/measured"}  # measured: the twin's lag runs on wall time
+    streams = ("sensor/", "tick/", "meta/sensor_ends", "meta/tick_ends")
+    for name in _arrays(a):
+        if name in timing or name.startswith(streams):
+            continue
+        np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)
+    np.testing.assert_allclose(a["data/measured"][:], b["data/measured"][:], atol=0.01)
+    assert a.attrs["summary"] == b.attrs["summary"]
+    for key in ("stop_reasons", "metric_names", "config"):
+        assert a.attrs[key] == b.attrs[key]
+
+
+@pytest.mark.parametrize(
+    "twin", [100], indirect=True
+)  # 1.5 s of one held force: under 200 samples, not "stuck"
+def test_the_twin_rides_out_a_loaded_machine(store: Store, twin) -> None:
+    """Beside CPU burners, with its control process frozen for 1.5 s mid-cut (SIGSTOP: what a loaded
+    machine did for 318 ms), the twin cuts on: its arm, world and deadlines stopped with it."""
+    _, config_path = twin
+    config = load_config(config_path)
+    from ninja_cli.datasets.coreset import CoreSet
+
+    scene = CoreSet(store.open("cores@latest")).scene
+    real_factory = _controller_factory(config, scene)
+    controllers = []
+
+    def factory():
+        controllers.append(real_factory())
+        return controllers[-1]
+
+    frozen: list[float] = []
+
+    def on_move(_label: str, moves: int) -> None:
+        if moves == 10 and not frozen:
+            os.kill(controllers[0].pid, signal.SIGSTOP)
+            threading.Timer(1.5, os.kill, args=(controllers[0].pid, signal.SIGCONT)).start()
+            frozen.append(time.time())
+
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(3)]
+    try:
+        summary = deploy.run(
+            store,
+            "sim",
+            config,
+            controller_factory=factory,
+            cores_ref="cores@latest",
+            indices=[0],
+            loop=LoopConfig(max_moves=30),
+            on_move=on_move,
+        )
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
+    assert frozen and summary.cuts[0]["outcome"] != "stopped", summary.stop_reason
+    periods = store.open(summary.ref, expect_kind="runs").group["tick/period"][:]
+    assert np.nanmax(periods) >= 1.4  # the loop really was frozen, and went on
+
+
+def _arrays(group, prefix: str = ""):
+    for name in group.array_keys():
+        yield prefix + name
+    for name in group.group_keys():
+        yield from _arrays(group[name], f"{prefix}{name}/")
 
 
 class _Exploding:
@@ -259,8 +387,10 @@ def test_the_real_robot_needs_explicit_confirmation(store: Store, cli) -> None:
 
 def test_no_sensor_server_is_a_clear_error(store: Store, tmp_path: Path) -> None:
     config = tmp_path / "nosensor.toml"
+    write_key(tmp_path / "sensor.key")
     config.write_text(
         f"[robot]\nstep_duration = 0.03\n[sensor]\nport = {_free_port()}\nconnect_timeout_s = 0.5\n"
+        'key_file = "sensor.key"\n'
     )
     env = os.environ | {"ROBONINJA_DATA": str(store.root)}
     result = subprocess.run(
@@ -286,6 +416,75 @@ def test_dry_run_checks_the_slicing_strokes_too(store: Store, cli, tmp_path: Pat
     result = cli(*args, sawing)
     assert result.exit_code == 2
     assert "leave the workspace box" in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--robot", "sim", "--index", "0", "--split", "eval"), "--index and --split both choose the cores"),
+        (("--robot", "ur5", "--dry-run", "--split", "eval"), "--index and --split choose cores of --cores"),
+        (
+            ("--robot", "ur5", "--dry-run", "--cores", "cores@v1", "--index", "0,1"),
+            "--dry-run plans one core",
+        ),
+        (("--robot", "ur5", "--dry-run", "--world", "mpm"), "--world is the digital twin's"),
+        (("--robot", "sim", "--robot-ip", "10.0.0.2"), "--robot-ip is the real arm's address"),
+    ],
+)
+def test_contradictory_options_are_refused_up_front(cli, tmp_path: Path, args, message) -> None:
+    """One line and exit 2 before anything is read: the data directory does not even exist."""
+    result = cli("deploy", *args, "--data-dir", tmp_path / "nowhere")
+    assert result.exit_code == 2
+    assert result.stderr.startswith(f"error: {message}") and result.stderr.count("\n") == 1, result.stderr
+
+
+class _GivingUp:
+    """A controller whose third move times out, as the real one does when its loop falls behind."""
+
+    def __init__(self) -> None:
+        self.moves, self.stopped = 0, []
+
+    def start(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def call(self, name, *args):
+        return None
+
+    def stop(self, reason: str) -> None:
+        self.stopped.append(reason)
+
+    def move(self, pose6, duration=None, detect=True):
+        from ninja_cli.errors import NinjaError
+        from ninja_cli.hardware.ur5 import MoveResult
+
+        self.moves += 1
+        if self.moves == 3:
+            raise NinjaError("the robot did not finish a 6.55 s move in time; stopped it")
+        pose = np.asarray(pose6, np.float64)
+        return MoveResult("reached", pose, pose, time.time(), "")
+
+    def log(self) -> dict:
+        empty, poses = np.zeros(0), np.zeros((0, 6))
+        return {
+            "tick_t": empty,
+            "tick_commanded": poses,
+            "tick_measured": poses,
+            "tick_period": empty,
+            "events": [],
+        }
+
+
+def test_a_stop_is_one_line_with_one_error_prefix(store: Store, cli, monkeypatch) -> None:
+    controller = _GivingUp()
+    monkeypatch.setattr("ninja_cli.cli.deploy._controller_factory", lambda *_: lambda: controller)
+    result = cli("deploy", "--robot", "sim", "--index", "0", "--data-dir", store.root)
+    assert result.exit_code == 2
+    line = "error: deploy stopped: the robot did not finish a 6.55 s move in time; stopped it; the run is saved as runs@v1"
+    assert result.stderr.splitlines()[-1] == line
+    assert controller.stopped == ["the robot did not finish a 6.55 s move in time; stopped it"]
 
 
 def test_policy_is_refused_for_the_non_adaptive_method(store: Store, cli) -> None:

@@ -235,6 +235,24 @@ def test_a_hung_control_process_is_terminated_into_the_shutdown(tmp_path: Path, 
     assert_shut_down(read_calls(log))
 
 
+def test_the_real_arm_stops_when_its_control_process_freezes(tmp_path: Path) -> None:
+    """The freeze the twin rides out (tests/test_deploy.py) stops the real arm: its deadlines are
+    wall time, so a move 1.2 s late is a loop out of control."""
+    controller, log = make(tmp_path)
+    with controller:
+        assert not controller.simulated
+        os.kill(controller.pid, signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            with pytest.raises(NinjaError, match=r"did not finish a 0\.20 s move in time"):
+                controller.move(scene(0.5, 0.18), 0.2)
+            assert time.monotonic() - t0 < 2.0
+        finally:
+            os.kill(controller.pid, signal.SIGCONT)
+        assert controller.fault == "the control loop did not finish a move in time"
+    assert_shut_down(read_calls(log))
+
+
 def test_sigint_in_the_control_process_stops_the_move(tmp_path: Path) -> None:
     controller, log = make(tmp_path)
     with controller:

@@ -33,7 +33,13 @@ def _indices(text: str | None) -> list[int] | None:
         raise ConfigError(f"--index takes core indices, e.g. 3 or 0,1,2; got {text!r}") from None
 
 
-def _config(robot: str, path: Path | None, robot_ip: str | None, sensor_host: str | None):
+def _config(
+    robot: str,
+    path: Path | None,
+    robot_ip: str | None,
+    sensor_host: str | None,
+    sensor_key_file: Path | None = None,
+):
     from ninja_cli.hardware.calibration import default_config_path, load_config
 
     config = load_config(path if path is not None else default_config_path(robot))
@@ -42,12 +48,16 @@ def _config(robot: str, path: Path | None, robot_ip: str | None, sensor_host: st
     if sensor_host is not None:
         host, port = _host_port(sensor_host)
         config = dataclasses.replace(config, sensor={**config.sensor, "host": host, "port": port})
+    if sensor_key_file is not None:
+        config = dataclasses.replace(config, sensor={**config.sensor, "key_file": str(sensor_key_file)})
     return config
 
 
 def _controller_factory(robot: str, config, scene):
+    from ninja_cli.hardware.protocol import read_key
     from ninja_cli.hardware.ur5 import Controller, RTDEFactory, SensorFactory
 
+    read_key(config.sensor["key_file"])  # a missing key fails now, before the models load
     sensor = SensorFactory(dict(config.sensor))
     if robot == "ur5":
         backend = RTDEFactory(config.robot.ip, config.robot.connect_timeout_s, config.robot.rate_hz)
@@ -69,6 +79,12 @@ def deploy(
         str | None,
         typer.Option(
             help="HOST:PORT of `roboninja sensor serve` (the Pi, or the twin's server). Default: sensor.host and sensor.port of --config."
+        ),
+    ] = None,
+    sensor_key_file: Annotated[
+        Path | None,
+        typer.Option(
+            help="The sensor link's key (`roboninja sensor keygen`). Default: sensor.key_file of --config, else ~/.config/roboninja/sensor.key."
         ),
     ] = None,
     config: Annotated[
@@ -134,7 +150,8 @@ def deploy(
     `--robot sim` is the digital twin: a simulated arm whose world's contact force goes to a
     separate `roboninja sensor serve --source twin` (start it first) and comes back through the
     same UDP protocol, client, filter, threshold and watchdog as the Pi. A stop (silent sensor,
-    an error in the policy, Ctrl-C) stops the arm first, then saves the run.
+    an error in the policy, Ctrl-C) stops the arm first, then saves the run. Each finished cut
+    is saved at once: after a kill, the same command again reuses them and makes the rest.
 
     Examples:
         roboninja sensor serve --source twin &   roboninja deploy --robot sim --split eval
@@ -151,11 +168,12 @@ def deploy(
             raise ConfigError(
                 "moving the real UR5 needs --yes-move-the-robot (check the poses first with --dry-run)"
             )
+        cores_ref = cores if cores is not None else ("cores@latest" if robot == "sim" else None)
+        _refuse_contradictions(robot, robot_ip, dry_run, cores_ref, _indices(index), split, world)
         loop = replace_checked(LoopConfig(), threshold=threshold, max_moves=max_moves)
-        cfg = _config(robot, config, robot_ip, sensor_host)
+        cfg = _config(robot, config, robot_ip, sensor_host, sensor_key_file)
         cut_angles = stage.parse_angles(angles) if angles is not None else list(cfg.cut.angles_deg)
         store = open_store(data_dir)
-        cores_ref = cores if cores is not None else ("cores@latest" if robot == "sim" else None)
         if dry_run:
             _dry_run(
                 store,
@@ -204,6 +222,28 @@ def deploy(
     _report(summary, json_out)
 
 
+def _refuse_contradictions(
+    robot: str,
+    robot_ip: str | None,
+    dry_run: bool,
+    cores_ref: str | None,
+    indices: list[int] | None,
+    split: str | None,
+    world: str,
+) -> None:
+    """Options that one of the others would silently override are a user error, before anything loads."""
+    if indices is not None and split is not None:
+        raise ConfigError("--index and --split both choose the cores: give one of them")
+    if (indices is not None or split is not None) and cores_ref is None:
+        raise ConfigError("--index and --split choose cores of --cores: give --cores too, or neither")
+    if dry_run and (split is not None or (indices is not None and len(indices) > 1)):
+        raise ConfigError("--dry-run plans one core: choose it with a single --index")
+    if robot == "ur5" and world != "geometric":
+        raise ConfigError("--world is the digital twin's (--robot sim); the real arm cuts a real object")
+    if robot == "sim" and robot_ip is not None:
+        raise ConfigError("--robot-ip is the real arm's address; the digital twin (--robot sim) has none")
+
+
 def _report(summary: Any, json_out: bool) -> None:
     if json_out:
         emit_json(
@@ -217,6 +257,7 @@ def _report(summary: Any, json_out: bool) -> None:
                     "collisions",
                     "stop_reason",
                     "seconds",
+                    "resumed",
                     "cuts",
                 )
             }
@@ -237,6 +278,8 @@ def _report(summary: Any, json_out: bool) -> None:
             c["stop_reason"],
         )
     out.print(view)
+    if summary.resumed:
+        err.print(f"{summary.resumed} finished cut(s) reused from an interrupted run", highlight=False)
     if summary.completion is not None:
         cut = "—" if summary.cut_mass is None else f"{summary.cut_mass:.3f}"
         out.print(

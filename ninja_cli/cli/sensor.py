@@ -1,7 +1,9 @@
-"""`roboninja sensor …`: serve the knife's load cell over UDP, watch it live, calibrate the threshold.
+"""`roboninja sensor …`: serve the knife's load cell over UDP, watch it live, calibrate the threshold,
+and make the key that authenticates the link.
 
 Examples:
-    roboninja sensor serve                                   # on the Pi: the HX711 on GPIO 23/24
+    roboninja sensor keygen                                  # on the workstation; copy the file to the Pi
+    roboninja sensor serve --key-file ~/sensor.key           # on the Pi: the HX711 on GPIO 23/24
     roboninja sensor serve --source synthetic --host 127.0.0.1
     roboninja sensor listen --host raspberrypi.local --seconds 10
     roboninja sensor calibrate --host raspberrypi.local --out calibration.json
@@ -23,9 +25,9 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from ninja_cli.cli.console import emit_json, err, out, progress_bars, user_errors
+from ninja_cli.cli.console import emit_json, err, fail, out, progress_bars, user_errors
 from ninja_cli.errors import ConfigError, NinjaError
-from ninja_cli.hardware.protocol import DEFAULT_PORT
+from ninja_cli.hardware.protocol import DEFAULT_PORT, default_key_path, read_key, write_key
 from ninja_cli.hardware.sensor import (
     THRESHOLD_RULE,
     SensorClient,
@@ -65,6 +67,14 @@ CountsPerNewton = Annotated[
     ),
 ]
 JsonOut = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON on stdout.")]
+KeyFile = Annotated[
+    Path | None,
+    typer.Option(
+        "--key-file",
+        help="The link's shared key, from `roboninja sensor keygen`. "
+        "Default: $XDG_CONFIG_HOME/roboninja/sensor.key, else ~/.config/roboninja/sensor.key.",
+    ),
+]
 
 
 def _positive(option: str, value: float) -> None:
@@ -82,6 +92,7 @@ def _open_source(
     twin_port: int,
     counts_per_newton: float,
     zero: int,
+    key: bytes,
 ):
     from ninja_cli.hardware import sources
 
@@ -95,7 +106,37 @@ def _open_source(
         return sources.SyntheticSource(rate=rate, zero=zero)
     if not 0 <= twin_port <= 65535:
         raise ConfigError(f"--twin-port must be in 0..65535, got {twin_port}")
-    return sources.TwinSource(twin_port, zero=zero, counts_per_newton=counts_per_newton)
+    return sources.TwinSource(twin_port, key, zero=zero, counts_per_newton=counts_per_newton)
+
+
+@app.command("keygen")
+def keygen(
+    out_file: Annotated[
+        Path | None,
+        typer.Option("--out", help="Where to write the key. Default: the path --key-file defaults to."),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing key file.")] = False,
+    json_out: JsonOut = False,
+) -> None:
+    """Write a new random 32-byte key (hex, mode 0600) that authenticates the sensor link.
+
+    The Pi's server and every client (listen, calibrate, deploy) need the same key: copy the file
+    to the Pi and name it with `sensor serve --key-file`.
+    Example: roboninja sensor keygen && scp ~/.config/roboninja/sensor.key pi@raspberrypi.local:
+    """
+    path = out_file if out_file is not None else default_key_path()
+    with user_errors():
+        write_key(path, force=force)
+    if json_out:
+        emit_json({"key_file": str(path)})
+        return
+    err.print(
+        f"wrote a new sensor key to {path} (readable by you only); copy it to the Pi and pass it to "
+        "`sensor serve --key-file`",
+        soft_wrap=True,
+        highlight=False,
+        markup=False,
+    )
 
 
 @app.command("serve")
@@ -130,21 +171,24 @@ def serve(
         float, typer.Option(help="Raw counts per newton of the simulated load cell (twin).")
     ] = 50_000.0,
     zero: Annotated[int, typer.Option(help="Raw counts with no load (twin, synthetic).")] = 550_000,
+    key_file: KeyFile = None,
 ) -> None:
     """Stream raw load-cell samples to every registered client until Ctrl-C or SIGTERM.
 
-    Runs on the Pi for the real HX711, or anywhere for replay, synthetic and twin sources.
+    Runs on the Pi for the real HX711, or anywhere for replay, synthetic and twin sources. Every
+    datagram is signed with the key of --key-file, and clients must hold the same key.
     Example: roboninja sensor serve --source synthetic --host 127.0.0.1
     """
     from ninja_cli.hardware.server import SensorServer
 
     with user_errors():
         _positive("--rate", rate)
+        key = read_key(key_file)
         src = _open_source(
-            source, rate, gpio_data, gpio_clock, file, loop, twin_port, counts_per_newton, zero
+            source, rate, gpio_data, gpio_clock, file, loop, twin_port, counts_per_newton, zero, key
         )
         try:
-            server = SensorServer(src, port=port, rate=rate, host=host)
+            server = SensorServer(src, key, port=port, rate=rate, host=host)
         except NinjaError:
             src.close()
             raise
@@ -162,9 +206,12 @@ def serve(
         )
         server.serve_forever()
     stats = server.stats()
+    twin = ""
+    if source is SourceKind.twin:
+        twin = f"; FORCE input: {src.forces} taken, {src.rejected} rejected, {src.stale} stale"
     err.print(
         f"stopped: {stats.sent} samples sent, {stats.glitches} glitch codes dropped, "
-        f"{stats.bad_datagrams} bad datagrams ignored",
+        f"{stats.rejected} datagrams rejected (bad MAC or malformed), {stats.replayed} replayed{twin}",
         soft_wrap=True,
         highlight=False,
     )
@@ -194,13 +241,21 @@ def _readout(stats: SensorStats, client: SensorClient, collisions: int) -> Text:
         line.append(f"  FAULT: {client.fault_reason}", style="bold red")
     line.append(
         f"\nrate {stats.rate_hz:.1f} Hz  received {stats.received}  dropped {stats.dropped}  "
-        f"reordered {stats.reordered}  duplicates {stats.duplicates}  invalid {stats.invalid}"
+        f"reordered {stats.reordered}  replayed {stats.replayed}  rejected {stats.rejected}"
     )
     return line
 
 
-def _connect(host: str, port: int, threshold: float, counts_per_newton: float | None) -> SensorClient:
-    config = SensorConfig(host=host, port=port, threshold=threshold, counts_per_newton=counts_per_newton)
+def _connect(
+    host: str, port: int, threshold: float, counts_per_newton: float | None, key_file: Path | None
+) -> SensorClient:
+    config = SensorConfig(
+        host=host,
+        port=port,
+        threshold=threshold,
+        counts_per_newton=counts_per_newton,
+        key_file=None if key_file is None else str(key_file),
+    )
     client = SensorClient(config)
     # A transient spinner, not a line: a failure to connect must stay a one-line error.
     with err.status(f"connecting to {host}:{port}; the first {config.tare_samples} samples set the zero…"):
@@ -219,17 +274,19 @@ def listen(
         float, typer.Option(help="Collision threshold on the tared, filtered signal (counts, or N).")
     ] = SensorConfig.threshold,
     counts_per_newton: CountsPerNewton = None,
+    key_file: KeyFile = None,
     json_out: JsonOut = False,
 ) -> None:
     """Watch the load cell live: tared value, rate, losses and the collision flag.
 
     The flag re-arms once the signal falls below half the threshold, and collisions are counted.
+    A fault (the sensor went silent, or stuck) is reported, and the command then exits 2.
     Example: roboninja sensor listen --host raspberrypi.local --seconds 10 --json
     """
     with user_errors():
         if seconds is not None:
             _positive("--seconds", seconds)
-        client = _connect(host, port, threshold, counts_per_newton)
+        client = _connect(host, port, threshold, counts_per_newton, key_file)
     collisions = 0
 
     def on_event(kind: str) -> None:
@@ -265,8 +322,10 @@ def listen(
     }
     if json_out:
         emit_json(result)
-        return
-    out.print(_readout(stats, client, collisions))
+    else:
+        out.print(_readout(stats, client, collisions))
+    if client.fault_reason is not None:
+        fail(f"sensor fault: {client.fault_reason}")
 
 
 def _parse_phases(phases: str) -> list[str]:
@@ -306,6 +365,7 @@ def calibrate(
         ),
     ] = "air,flesh,core",
     counts_per_newton: CountsPerNewton = None,
+    key_file: KeyFile = None,
     material: Annotated[
         str,
         typer.Option(
@@ -328,8 +388,9 @@ def calibrate(
     with user_errors():
         names = _parse_phases(phases)
         _positive("--seconds", seconds)
+        read_key(key_file)  # a missing key fails before the user is asked to set anything up
         _ask(yes, "hold the knife in the air, touching nothing, for the zero")
-        client = _connect(host, port, SensorConfig.threshold, counts_per_newton)
+        client = _connect(host, port, SensorConfig.threshold, counts_per_newton, key_file)
         results = {}
         with client:
             for name in names:

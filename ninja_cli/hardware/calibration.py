@@ -301,7 +301,10 @@ def load_config(path: Path | None) -> DeployConfig:
         config = DeployConfig(**parts)
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
-    return dataclasses.replace(config, sensor=_sensor(data.get("sensor", {}), where))
+    sensor = _sensor(data.get("sensor", {}), where)
+    if sensor["key_file"] is not None:  # relative to the config file, as its reader would expect
+        sensor["key_file"] = str(Path(path).parent / Path(sensor["key_file"]).expanduser())
+    return dataclasses.replace(config, sensor=sensor)
 
 
 def _rz(angle_rad: float) -> np.ndarray:

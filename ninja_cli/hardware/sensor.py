@@ -4,14 +4,23 @@ the server's samples into a collision flag, with a watchdog that turns silence i
 The authors' controller thresholded the absolute raw count with no tare and no filter, its
 reorder check never fired, and a 1 s recv timeout was its only watchdog. Here the zero is the
 median of the first samples, a short median (or mean) filter rejects single-sample spikes, every
-datagram is checked (garbage, losses, duplicates, reordering are counted), and silence longer
-than `watchdog_s` raises `fault`. Samples are processed in the receiver thread as they land,
-so a collision is flagged within milliseconds of the server reading it.
+datagram is checked and counted, and silence longer than `watchdog_s` raises `fault`. Samples
+are processed in the receiver thread as they land, so a collision is flagged within milliseconds
+of the server reading it.
+
+What reaches the filter must come from the server, now: every datagram's MAC is checked
+(`protocol`), and a sample is taken only if it is the newest of its server session. Within a
+session an old seq is a replay or a late packet, never taken; a new session (a restarted server)
+is taken only when stamped after the latest sample, so a packet resent from an earlier session
+cannot switch the client back to it. A forger without the key can neither raise a collision nor
+silence the link by a jump in seq; what it sends is counted as rejected, and when the watchdog
+fires its reason says whether such packets, or replayed ones, came instead of samples.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import math
 import socket
@@ -28,14 +37,16 @@ import numpy as np
 from ninja_cli.errors import ConfigError, NinjaError
 from ninja_cli.hardware.protocol import (
     DEFAULT_PORT,
+    Link,
     ProtocolError,
     Sample,
-    decode,
-    encode_register,
-    encode_unregister,
+    default_key_path,
+    read_key,
 )
 
-REGISTER_EVERY_S = 0.5  # REGISTER is re-sent this often until samples flow (UDP may lose it)
+# REGISTER is re-sent this often while no sample comes: UDP may lose it, and a restarted server
+# has forgotten its clients.
+REGISTER_EVERY_S = 0.5
 WATCHDOG_TICK_S = 0.005
 RATE_WINDOW_S = 1.0
 RECENT_SEQS = 4096  # how far back a late sample can still be told apart from a duplicate
@@ -58,7 +69,7 @@ class CalibrationError(NinjaError):
 @dataclass(frozen=True)
 class SensorConfig:
     """How the client turns raw counts into collisions (threshold in counts, or newtons when
-    `counts_per_newton` is set)."""
+    `counts_per_newton` is set); `key_file` holds the link's key (None: `default_key_path()`)."""
 
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT
@@ -70,6 +81,7 @@ class SensorConfig:
     watchdog_s: float = 0.2
     connect_timeout_s: float = 2.0
     stuck_samples: int = 200  # this many identical raw values in a row → fault (0: never)
+    key_file: str | None = None
 
     def __post_init__(self) -> None:
         if not self.host:
@@ -90,6 +102,8 @@ class SensorConfig:
             raise ConfigError(f"tare_samples must be >= 1, got {self.tare_samples}")
         if self.stuck_samples < 0:
             raise ConfigError(f"stuck_samples must be >= 0 (0: off), got {self.stuck_samples}")
+        if self.key_file is not None and not (isinstance(self.key_file, str) and self.key_file.strip()):
+            raise ConfigError(f"sensor key_file must be a path, got {self.key_file!r}")
         for name in ("watchdog_s", "connect_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -102,16 +116,19 @@ class SensorStats:
 
     received: samples taken in order (the tare's included); dropped: sequence numbers skipped
     and never seen since; reordered: samples that came after a later one (discarded as stale);
-    duplicates: a sequence number seen before (discarded); invalid: datagrams that are not a
-    valid SAMPLE; rate_hz: over the last second; value: latest tared, filtered signal (None
-    before the tare); zero: the tare in raw counts (None before it).
+    replayed: authentic samples already seen or too old for their session, or from an earlier
+    session (discarded); rejected: datagrams that are not an authentic SAMPLE (bad MAC,
+    malformed, another protocol version, another type); sessions: server starts seen;
+    rate_hz: over the last second; value: latest tared, filtered signal (None before the tare);
+    zero: the tare in raw counts (None before it).
     """
 
     received: int
     dropped: int
     reordered: int
-    duplicates: int
-    invalid: int
+    replayed: int
+    rejected: int
+    sessions: int
     rate_hz: float
     value: float | None
     zero: float | None
@@ -127,6 +144,9 @@ class SensorClient:
 
     def __init__(self, config: SensorConfig, on_event: Callable[[str], None] | None = None) -> None:
         self.config = config
+        self._key_path = config.key_file or default_key_path()
+        self._link = Link(read_key(self._key_path))
+        self._control_seq = itertools.count()
         self.on_event = on_event
         self.armed = False
         self.collision = threading.Event()
@@ -145,12 +165,18 @@ class SensorClient:
         self._zero: float | None = None
         self._window: deque[float] = deque(maxlen=config.window)
         self._value: float | None = None
+        self._session: bytes | None = None
+        self._stamp = -math.inf  # the server time of the newest sample taken
         self._last_seq: int | None = None
         self._first_seq = 0
         self._seen: set[int] = set()
-        self._received = self._dropped = self._reordered = self._duplicates = self._invalid = 0
+        self._received = self._dropped = self._reordered = self._replayed = self._rejected = 0
+        self._sessions = 0
+        self._why_rejected = ""
+        self._bad_before = (0, 0)  # (rejected, replayed) when the last sample was taken
         self._arrivals: deque[float] = deque(maxlen=8192)
         self._last_arrival = 0.0
+        self._last_register = -math.inf
         self._last_raw: int | None = None
         self._repeats = 0
         self._log: deque[tuple] = deque(maxlen=LOG_MAX)
@@ -175,25 +201,23 @@ class SensorClient:
         self._sock.settimeout(_RECV_POLL_S)
         self._started = True
         self._spawn(self._receive, "sensor-receive")
-        deadline = time.monotonic() + cfg.connect_timeout_s
-        while not self._tared.is_set():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                received = self._received
-                self.close()
-                where = f"{cfg.host}:{cfg.port}"
-                if received == 0:
-                    raise SensorError(
-                        f"no samples from {where} within {cfg.connect_timeout_s:g}s: "
-                        "is `roboninja sensor serve` running?"
-                    )
+        if not self._tared.wait(cfg.connect_timeout_s):
+            received = self._received
+            self.close()
+            where = f"{cfg.host}:{cfg.port}"
+            if received == 0:
                 raise SensorError(
-                    f"only {received} of {cfg.tare_samples} tare samples from {where} "
-                    f"within {cfg.connect_timeout_s:g}s: is the server's rate that low?"
+                    f"no samples from {where} within {cfg.connect_timeout_s:g}s: "
+                    + (
+                        self._bad_news()
+                        or f"is `roboninja sensor serve` running, with the same key as {self._key_path}? "
+                        "(a server ignores a client with another key)"
+                    )
                 )
-            if self._received == 0:
-                self._send(encode_register())
-            self._tared.wait(min(REGISTER_EVERY_S, remaining))
+            raise SensorError(
+                f"only {received} of {cfg.tare_samples} tare samples from {where} "
+                f"within {cfg.connect_timeout_s:g}s: is the server's rate that low?"
+            )
         self._spawn(self._watch, "sensor-watchdog")
 
     def rearm(self) -> None:
@@ -214,8 +238,9 @@ class SensorClient:
                 received=self._received,
                 dropped=self._dropped,
                 reordered=self._reordered,
-                duplicates=self._duplicates,
-                invalid=self._invalid,
+                replayed=self._replayed,
+                rejected=self._rejected,
+                sessions=self._sessions,
                 rate_hz=(n - 1) / span if span > 0 else 0.0,
                 value=self._value,
                 zero=self._zero,
@@ -238,13 +263,12 @@ class SensorClient:
         if self._closed:
             return
         self._closed = True
-        if self._sock is not None:
-            self._send(encode_unregister())
         self._stop.set()
         for thread in self._threads:
             if thread is not threading.current_thread():
                 thread.join(1.0)
-        if self._sock is not None:
+        if self._sock is not None:  # after the receiver stopped, so no REGISTER follows it
+            self._send(self._link.unregister(next(self._control_seq)))
             self._sock.close()
 
     def __enter__(self) -> SensorClient:
@@ -276,6 +300,10 @@ class SensorClient:
     def _receive(self) -> None:
         sock = self._sock
         while not self._stop.is_set():
+            now = time.monotonic()
+            if now - max(self._last_arrival, self._last_register) > REGISTER_EVERY_S:
+                self._last_register = now
+                self._send(self._link.register(next(self._control_seq)))
             try:
                 data = sock.recv(256)
             except TimeoutError:
@@ -286,17 +314,21 @@ class SensorClient:
 
     def _handle(self, data: bytes, t_recv: float) -> None:
         try:
-            message = decode(data)
-        except ProtocolError:
-            message = None
+            message = self._link.decode(data)
+        except ProtocolError as e:
+            message, why = None, str(e)
+        else:
+            why = f"a {type(message).__name__}, not a Sample"
         raised = False
         with self._lock:
             if not isinstance(message, Sample):
-                self._invalid += 1
+                self._rejected += 1
+                self._why_rejected = why
                 return
-            if not self._in_order(message.seq):
+            if not self._admit(message):
                 return
             self._received += 1
+            self._bad_before = (self._rejected, self._replayed)
             self._last_arrival = time.monotonic()
             self._arrivals.append(self._last_arrival)
             stuck = self._same_raw(message.value)
@@ -342,35 +374,58 @@ class SensorClient:
         self.fault.set()
         return True
 
-    def _in_order(self, seq: int) -> bool:
-        """Update the loss/duplicate/reorder counts for `seq`; True when it is the newest yet."""
-        last = self._last_seq
-        if last is None:
-            self._last_seq = self._first_seq = seq
-            self._seen.add(seq)
-            return True
-        if seq > last:
-            self._dropped += seq - last - 1
-            self._last_seq = seq
+    def _admit(self, sample: Sample) -> bool:
+        """Update the session and the loss/replay/reorder counts; True when `sample` is the newest yet."""
+        if sample.session != self._session:
+            if sample.timestamp <= self._stamp:
+                self._replayed += 1  # resent from an earlier session: never switch back to one
+                return False
+            # A server started (or restarted): its numbering starts again. A half-done tare starts
+            # over, so that it holds one session's samples only.
+            self._session, self._last_seq, self._sessions = sample.session, None, self._sessions + 1
+            self._seen.clear()
+            self._tare.clear()
+        seq, last = sample.seq, self._last_seq
+        if last is None or seq > last:
+            if last is not None:
+                self._dropped += seq - last - 1
+            else:
+                self._first_seq = seq
+            self._last_seq, self._stamp = seq, max(self._stamp, sample.timestamp)
             self._seen.add(seq)
             if len(self._seen) > 2 * RECENT_SEQS:
                 self._seen = {s for s in self._seen if s > seq - RECENT_SEQS}
             return True
-        if seq <= last - RECENT_SEQS or seq < self._first_seq:
-            self._reordered += 1  # too old to tell: stale either way
-        elif seq in self._seen:
-            self._duplicates += 1
+        if seq <= last - RECENT_SEQS or seq < self._first_seq or seq in self._seen:
+            self._replayed += 1  # seen, or too old to tell: taken again, it would be stale anyway
         else:
             self._reordered += 1
             self._dropped -= 1  # counted in a gap when a later one came first: it did arrive
             self._seen.add(seq)
         return False
 
+    def _bad_news(self) -> str:
+        """What came instead of samples since the last one taken: rejected and replayed packets."""
+        rejected = self._rejected - self._bad_before[0]
+        replayed = self._replayed - self._bad_before[1]
+        news = []
+        if rejected:
+            news.append(
+                f"{rejected} packets rejected (last: {self._why_rejected}): check the key file, "
+                "or a forger on the network"
+            )
+        if replayed:
+            news.append(f"{replayed} replayed packets ignored: someone resends captured packets")
+        return "; ".join(news)
+
     def _watch(self) -> None:
         while not self._stop.wait(WATCHDOG_TICK_S):
             silent = time.monotonic() - self._last_arrival
             if silent > self.config.watchdog_s:
-                self.fault_reason = f"sensor silent for {silent * 1000:.0f} ms"
+                with self._lock:
+                    news = self._bad_news()
+                reason = f"sensor silent for {silent * 1000:.0f} ms"
+                self.fault_reason = f"{reason}; {news}" if news else reason
                 self.fault_time = time.time()
                 self.fault.set()
                 self._emit("fault")

@@ -1,9 +1,18 @@
 """The sensor server (on the Pi, or locally for replay, synthetic and twin sources): reads a
-`Source` at a fixed rate and streams one SAMPLE datagram per reading to every registered client.
+`Source` at a fixed rate and streams one signed SAMPLE datagram per reading to every registered
+client.
 
-Unlike the authors' server, a datagram it cannot parse is counted, never fatal, HX711 glitch
-codes are dropped before they get a sequence number (so clients count real losses only), and
-it stops cleanly on close(), SIGINT or SIGTERM.
+Unlike the authors' server, a datagram it cannot parse or authenticate is counted, never fatal,
+HX711 glitch codes are dropped before they get a sequence number (so clients count real losses
+only), and it stops cleanly on close(), SIGINT or SIGTERM.
+
+Each start draws a new session nonce and numbers its samples from 0, so a client tells a
+restarted server from a replay. Registrations are authenticated too, and held per client address
+and session: an UNREGISTER counts only when its seq is newer than the last from that session,
+and a session that unregistered cannot register again, so a captured message resent cannot stop
+a live client's stream or revive an ended one. What is left to someone on the Wi-Fi is denial of
+service (jamming, or crowding out MAX_CLIENTS with captured REGISTERs of clients that died
+without UNREGISTER): silence, which the client's watchdog turns into a stop.
 """
 
 from __future__ import annotations
@@ -13,7 +22,7 @@ import signal
 import socket
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from types import TracebackType
 
@@ -21,9 +30,8 @@ from ninja_cli.errors import ConfigError, NinjaError
 from ninja_cli.hardware.protocol import (
     DEFAULT_PORT,
     Control,
+    Link,
     ProtocolError,
-    decode,
-    encode_sample,
     is_glitch,
 )
 from ninja_cli.hardware.sources import EndOfSource, Source
@@ -31,6 +39,7 @@ from ninja_cli.hardware.sources import EndOfSource, Source
 # A client that died without UNREGISTER stays registered (UDP cannot tell); the oldest
 # registration is dropped past this many, so restarts of a controller do not pile up.
 MAX_CLIENTS = 8
+ENDED_SESSIONS = 256  # client sessions that unregistered, remembered so their REGISTERs stay dead
 _POLL_S = 0.1  # how often the listener looks at the stop flag
 
 
@@ -44,24 +53,32 @@ class ServerStats:
 
     sent: samples stamped and streamed (= the next seq); datagrams: sendto() calls that worked
     (sent × clients); clients: registered now; glitches: HX711 garbage codes dropped;
-    bad_datagrams: received datagrams that were not REGISTER/UNREGISTER; send_errors: failed
-    sendto() calls; empty_reads: source reads with no sample.
+    rejected: received datagrams that were not an authentic REGISTER/UNREGISTER (bad MAC,
+    malformed, another version, another type); replayed: authentic ones already used (an old seq,
+    an ended session); send_errors: failed sendto() calls; empty_reads: source reads with no sample.
     """
 
     sent: int
     datagrams: int
     clients: int
     glitches: int
-    bad_datagrams: int
+    rejected: int
+    replayed: int
     send_errors: int
     empty_reads: int
 
 
 class SensorServer:
-    """Stream `source` at up to `rate` Hz on UDP `host:port` (port 0: any free one, see `address`)."""
+    """Stream `source` at up to `rate` Hz on UDP `host:port` (port 0: any free one, see `address`),
+    signed with the shared `key`."""
 
     def __init__(
-        self, source: Source, port: int = DEFAULT_PORT, rate: float = 80.0, host: str = "0.0.0.0"
+        self,
+        source: Source,
+        key: bytes,
+        port: int = DEFAULT_PORT,
+        rate: float = 80.0,
+        host: str = "0.0.0.0",
     ) -> None:
         if not (math.isfinite(rate) and rate > 0):
             raise ConfigError(f"--rate must be > 0 Hz, got {rate}")
@@ -69,6 +86,7 @@ class SensorServer:
             raise ConfigError(f"--port must be in 0..65535, got {port}")
         self.source = source
         self.rate = rate
+        self.link = Link(key)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((host, port))
@@ -79,7 +97,9 @@ class SensorServer:
                 f"cannot bind UDP {host}:{port} ({reason}); is another server running?"
             ) from None
         self._sock.settimeout(_POLL_S)
-        self._clients: OrderedDict[tuple[str, int], None] = OrderedDict()
+        # address → (client session, its newest control seq)
+        self._clients: OrderedDict[tuple[str, int], tuple[bytes, int]] = OrderedDict()
+        self._ended: deque[bytes] = deque(maxlen=ENDED_SESSIONS)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._loop_done = threading.Event()
@@ -87,7 +107,8 @@ class SensorServer:
         self._loop_thread: threading.Thread | None = None
         self._closed = False
         self._seq = 0
-        self._datagrams = self._glitches = self._bad = self._send_errors = self._empty = 0
+        self._datagrams = self._glitches = self._send_errors = self._empty = 0
+        self._rejected = self._replayed = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -102,7 +123,8 @@ class SensorServer:
             datagrams=self._datagrams,
             clients=clients,
             glitches=self._glitches,
-            bad_datagrams=self._bad,
+            rejected=self._rejected,
+            replayed=self._replayed,
             send_errors=self._send_errors,
             empty_reads=self._empty,
         )
@@ -165,21 +187,34 @@ class SensorServer:
             except OSError:  # an ICMP error from an earlier send, or the socket closed on stop
                 continue
             try:
-                message = decode(data)
+                message = self.link.decode(data)
             except ProtocolError:
-                self._bad += 1
+                self._rejected += 1
                 continue
             if not isinstance(message, Control):
-                self._bad += 1
+                self._rejected += 1
                 continue
             with self._lock:
-                if message.kind == "register":
-                    self._clients[addr] = None
-                    self._clients.move_to_end(addr)
-                    while len(self._clients) > MAX_CLIENTS:
-                        self._clients.popitem(last=False)
-                else:
-                    self._clients.pop(addr, None)
+                if not self._control(message, addr):
+                    self._replayed += 1
+
+    def _control(self, message: Control, addr: tuple[str, int]) -> bool:
+        """Apply an authentic REGISTER/UNREGISTER (under the lock); False when it was used before."""
+        known = self._clients.get(addr)
+        same = known is not None and known[0] == message.session
+        if message.kind == "register":
+            if message.session in self._ended or (same and message.seq <= known[1]):
+                return False
+            self._clients[addr] = (message.session, message.seq)
+            self._clients.move_to_end(addr)
+            while len(self._clients) > MAX_CLIENTS:
+                self._clients.popitem(last=False)
+            return True
+        if not same or message.seq <= known[1]:
+            return False
+        del self._clients[addr]
+        self._ended.append(message.session)
+        return True
 
     def _stream(self) -> None:
         period = 1.0 / self.rate
@@ -202,7 +237,7 @@ class SensorServer:
             if is_glitch(value):
                 self._glitches += 1
                 continue
-            data = encode_sample(self._seq, stamp, value)
+            data = self.link.sample(self._seq, stamp, value)
             self._seq += 1
             with self._lock:
                 targets = list(self._clients)

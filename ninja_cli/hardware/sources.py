@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 from ninja_cli.errors import ConfigError, NinjaError
-from ninja_cli.hardware.protocol import Force, ProtocolError, decode
+from ninja_cli.hardware.protocol import Force, Link, ProtocolError
 
 # JoyIT-hx711py: maintained by the board's vendor, pure Python on gpiozero (the Raspberry Pi OS
 # GPIO library, lgpio underneath on Bookworm and later), so a plain pip install works on a Pi
@@ -25,8 +25,12 @@ from ninja_cli.hardware.protocol import Force, ProtocolError, decode
 HX711_MODULE = "JoyIT_hx711py.JoyIT_hx711py"
 HX711_INSTALL = "pip install JoyIT-hx711py gpiozero lgpio"
 _OFFSET_BINARY = 0x80_0000  # JoyIT's read() returns the 24 bits as offset binary
-_ADC_MIN, _ADC_MAX = -(2**23), 2**23 - 2  # 2^23 - 1 is the saturation (glitch) code
+_ADC_MIN, _ADC_TOP = -(2**23), 2**23 - 1  # 24-bit two's complement; the top is the saturation (glitch) code
 DEFAULT_REPLAY_RATE = 80.0  # Hz, the HX711's fast rate, for a trace without a `t` column
+# A trace's times are seconds: beyond 1e10 a float no longer resolves a sample period, and a
+# pause longer than an hour is no recording a replay should sleep through.
+MAX_TRACE_T = 1e10
+MAX_TRACE_GAP_S = 3600.0
 
 
 class SourceError(NinjaError):
@@ -133,10 +137,24 @@ def read_trace(path: Path) -> tuple[list[float] | None, list[int]]:
         except ValueError:
             raise SourceError(f"{path} line {n}: not a number: {line!r}") from None
         if columns == 2:
-            if times and numbers[0] < times[-1]:
-                raise SourceError(f"{path} line {n}: t goes backwards ({numbers[0]} after {times[-1]})")
-            times.append(numbers[0])
-        values.append(round(numbers[-1]))
+            t = numbers[0]
+            if abs(t) > MAX_TRACE_T:
+                raise SourceError(f"{path} line {n}: t = {t:.10g} s is beyond ±{MAX_TRACE_T:g} s")
+            if times and t < times[-1]:
+                raise SourceError(f"{path} line {n}: t goes backwards ({t:g} after {times[-1]:g})")
+            if times and t - times[-1] > MAX_TRACE_GAP_S:
+                raise SourceError(
+                    f"{path} line {n}: t jumps {t - times[-1]:g} s after the previous sample "
+                    f"(more than {MAX_TRACE_GAP_S:g} s)"
+                )
+            times.append(t)
+        value = numbers[-1]
+        if not _ADC_MIN <= value <= _ADC_TOP:
+            raise SourceError(
+                f"{path} line {n}: value {value:.10g} is outside the HX711's 24-bit range "
+                f"[{_ADC_MIN}, {_ADC_TOP}]"
+            )
+        values.append(round(value))
     if not values:
         raise SourceError(f"{path}: no samples after the header")
     return (times if columns == 2 else None), values
@@ -246,22 +264,31 @@ class TwinSource:
     the HX711's 24-bit range, so the real client stack runs unchanged against the simulation.
 
     Reads do not block: the server's rate paces them. The latest force holds until the next one
-    (zero before the first); older FORCEs arriving late from the same world and garbage datagrams are counted and ignored;
-    a FORCE from a new sender (the next deploy's world) starts the numbering again.
+    (zero before the first). FORCEs are signed with the link's key, as samples are: anything
+    unauthentic is counted as rejected, and a FORCE older than the latest (a late or resent one
+    from the same world, or one from an earlier world) as stale. A new session stamped after the
+    latest FORCE is the next deploy's world: its numbering starts again.
     """
 
     def __init__(
-        self, port: int, zero: int = 550_000, counts_per_newton: float = 50_000.0, host: str = "127.0.0.1"
+        self,
+        port: int,
+        key: bytes,
+        zero: int = 550_000,
+        counts_per_newton: float = 50_000.0,
+        host: str = "127.0.0.1",
     ) -> None:
         if not math.isfinite(counts_per_newton):
             raise ConfigError(f"counts_per_newton must be finite, got {counts_per_newton}")
         self.zero, self.counts_per_newton = zero, counts_per_newton
         self.forces = 0
-        self.garbage = 0
+        self.rejected = 0
         self.stale = 0
         self.force: float | None = None
+        self._link = Link(key)
+        self._session: bytes | None = None
         self._force_seq = -1
-        self._sender: tuple[str, int] | None = None
+        self._stamp = -math.inf
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind((host, port))
@@ -280,20 +307,25 @@ class TwinSource:
     def _drain(self) -> None:
         while True:
             try:
-                data, sender = self._sock.recvfrom(64)
+                data = self._sock.recv(64)
             except OSError:  # BlockingIOError: nothing more now; anything else: closed
                 return
             try:
-                message = decode(data)
+                message = self._link.decode(data)
             except ProtocolError:
-                self.garbage += 1
+                self.rejected += 1
                 continue
             if not isinstance(message, Force):
-                self.garbage += 1
-            elif sender == self._sender and message.seq < self._force_seq:
+                self.rejected += 1
+            elif (
+                message.seq <= self._force_seq
+                if message.session == self._session
+                else message.timestamp <= self._stamp
+            ):
                 self.stale += 1
-            else:  # a new sender is a new twin world (a new deploy): its numbering starts again
-                self._sender, self._force_seq, self.force = sender, message.seq, message.force
+            else:
+                self._session, self._force_seq = message.session, message.seq
+                self._stamp, self.force = message.timestamp, message.force
                 self.forces += 1
 
     def read(self) -> int | None:
@@ -301,7 +333,7 @@ class TwinSource:
         if self.force is None:
             return self.zero
         counts = self.zero + self.counts_per_newton * self.force
-        return round(min(max(counts, _ADC_MIN), _ADC_MAX))
+        return round(min(max(counts, _ADC_MIN), _ADC_TOP - 1))
 
     def close(self) -> None:
         self._sock.close()

@@ -5,7 +5,8 @@ its workspace checks and its stop path run unchanged. Its tool tracks the servo 
 a first-order lag, as a servoL with lookahead does. A world thread turns the tool's pose into
 the force a load cell on the knife would read — the flesh's drag on the immersed part of the
 blade, and a stiff spring once the blade presses into the core — adds the sensor's noise, a
-slow drift and the Wi-Fi latency, and publishes it as `FORCE` messages to a separate
+slow drift and the Wi-Fi latency, and publishes it as `FORCE` messages, signed with the
+`[sensor]` key file (the one link key the twin server also signs its samples with), to a separate
 `roboninja sensor serve --source twin` process. The collision comes back only through that
 server, the UDP protocol, the client's tare, filter, threshold and watchdog — never directly —
 so the twin exercises the whole deploy path, and killing the server stops the robot as on the
@@ -19,6 +20,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import shapely
@@ -89,6 +91,7 @@ class SimRobot:
         self.lock = threading.Lock()
         self.running = True
         self.rng = np.random.default_rng(world.seed)
+        self.link = protocol.Link(protocol.read_key(config.sensor.get("key_file")))
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.thread = threading.Thread(target=self._world_loop, name="twin-world", daemon=True)
         self.thread.start()
@@ -117,7 +120,7 @@ class SimRobot:
             while delayed and delayed[0][0] <= now:
                 _, out = delayed.popleft()
                 self.socket.sendto(
-                    protocol.encode_force(seq, time.time(), out),
+                    self.link.force(seq, time.time(), out),
                     (self.world.force_host, self.world.force_port),
                 )
                 seq += 1
@@ -165,8 +168,10 @@ class SimRobot:
 
 @dataclass(frozen=True)
 class TwinFactory:
-    """Builds a `SimRobot` inside the control process (picklable, as the spawn start method needs)."""
+    """Builds a `SimRobot` inside the control process (picklable, as the spawn start method needs).
+    `simulated`: the controller times this robot's deadlines on the twin's clock, not wall time."""
 
+    simulated: ClassVar[bool] = True
     config: DeployConfig
     scene: SceneConfig
     world: TwinConfig

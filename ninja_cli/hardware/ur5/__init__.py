@@ -15,6 +15,10 @@ stop shuts the arm down. On every way out of the process — a normal close, an 
 Ctrl-C or SIGTERM, an operator stop, a silent sensor, the main process dying — the order is
 `servoStop()` → `stopScript()` → `disconnect()`, each attempted even when an earlier one raised.
 
+The real arm's deadlines (a move's, the sensor's silence) are wall time; the digital twin's run
+on its own clock, the loop's ticks, so a loaded machine that stalls the twin does not stop it
+(see `controller`).
+
 ur_rtde is imported only inside `RTDEBackend`, so the digital twin and the tests need none.
 
 The pieces: `backend` (the robot and the sensor behind the loop), `interpolator`, `messages`

@@ -65,6 +65,8 @@ class SensorLike(Protocol):
 
     def drain(self) -> dict[str, np.ndarray]: ...
 
+    def stats(self) -> Any: ...  # `.received`: samples so far (the twin's silence check)
+
 
 class RTDEBackend:
     """ur_rtde's control and receive interfaces behind the `Backend` calls."""

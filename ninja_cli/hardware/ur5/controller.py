@@ -1,5 +1,14 @@
 """The main process's side: spawns the control process, sends it commands, files what it
-reports, and turns stops and failures into NinjaErrors."""
+reports, and turns stops and failures into NinjaErrors.
+
+The real arm's deadlines are wall time, and strict: a move that is late is a loop that is not
+in control, so it is stopped. The digital twin's (a backend factory with `simulated = True`)
+run on the twin's clock instead — the control loop's ticks × 1/rate, shared by the control
+process — because the simulated arm only moves on a tick: a machine too loaded to run the
+control process for a while (318 ms seen with a load average of 6 on 2 cores) stalls the arm
+with it, and that is no reason to stop a simulation. Raising the twin's priority instead would
+need root (or CAP_SYS_NICE). A freeze of more than `[sensor] stuck_samples` server periods still
+stops the twin: the server repeats the frozen world's last force, a flat line."""
 
 from __future__ import annotations
 
@@ -17,7 +26,7 @@ import numpy as np
 
 from ninja_cli.errors import NinjaError
 from ninja_cli.hardware.calibration import DeployConfig, Workspace, WorkspaceError
-from ninja_cli.hardware.ur5.backend import Backend, SensorLike
+from ninja_cli.hardware.ur5.backend import Backend, SensorFactory, SensorLike
 from ninja_cli.hardware.ur5.interpolator import Interpolator
 from ninja_cli.hardware.ur5.messages import (
     CallCommand,
@@ -40,6 +49,7 @@ from ninja_cli.hardware.ur5.servo_loop import control_process
 START_TIMEOUT_MARGIN_S = 30.0  # spawning and importing the control process, on top of the connect
 CLOSE_GRACE_S = 3.0  # how long close() waits for the shutdown before it terminates the process
 _REASON_BYTES = 512
+TWIN_STALL_S = 5.0  # wall time without a tick of the twin's loop: hung, not slow
 
 
 class Controller:
@@ -48,6 +58,9 @@ class Controller:
     Use as `with Controller(config, RTDEFactory(ip, timeout), SensorFactory(params)) as c:
     c.move(pose6)`. After a stop that is not a collision (an operator stop, a silent sensor, an
     error), every further move raises a NinjaError with the first reason until `close()`.
+
+    Over the twin, the load-cell client's own wall-clock watchdog only catches a twin stalled for
+    `TWIN_STALL_S`; the loop times `[sensor] watchdog_s` of silence on the twin's clock.
     """
 
     def __init__(
@@ -58,6 +71,10 @@ class Controller:
     ) -> None:
         self.config = config
         self.workspace = Workspace(config.workspace)
+        self.simulated = bool(getattr(backend_factory, "simulated", False))
+        if self.simulated and isinstance(sensor_factory, SensorFactory):
+            watchdog = max(float(sensor_factory.params.get("watchdog_s", 0.0)), TWIN_STALL_S)
+            sensor_factory = SensorFactory({**sensor_factory.params, "watchdog_s": watchdog})
         self._backend_factory, self._sensor_factory = backend_factory, sensor_factory
         self._ctx = mp.get_context("spawn")  # the main process holds torch and Taichi: fork is unsafe
         self._proc: Any = None
@@ -89,14 +106,16 @@ class Controller:
         self._up = ctx.Queue()
         self._stop, self._closing = ctx.Event(), ctx.Event()
         self._reason = ctx.Array("c", _REASON_BYTES)
+        self._tick_count = ctx.Value("q", 0, lock=False)  # written by the control loop only
         self._proc = ctx.Process(
             target=control_process,
             args=(
                 self.config,
                 self._backend_factory,
                 self._sensor_factory,
-                (reader, self._up, self._stop, self._closing, self._reason),
+                (reader, self._up, self._stop, self._closing, self._reason, self._tick_count),
                 os.getpid(),
+                self.simulated,
             ),
             name="roboninja-control",
             daemon=True,
@@ -132,8 +151,9 @@ class Controller:
             self._commanded, target, duration, r.max_linear_speed, r.max_angular_speed
         ).duration
         seq = self._send(lambda seq: MoveCommand(seq, target, duration, bool(detect)))
+        clock = _TwinClock(self._tick_count, 1.0 / r.rate_hz) if self.simulated else time.monotonic
         try:
-            message = self._wait(seq, expected + 1.0 + 25.0 / r.rate_hz)
+            message = self._wait(seq, expected + 1.0 + 25.0 / r.rate_hz, clock)
         except TimeoutError:
             self.stop("the control loop did not finish a move in time")
             raise NinjaError(
@@ -271,9 +291,9 @@ class Controller:
                 return
             self._take(message)
 
-    def _wait(self, seq: int | None, timeout: float) -> Any:
-        """The reply to command `seq` (None: the ready pose); TimeoutError after `timeout` s."""
-        deadline = time.monotonic() + timeout
+    def _wait(self, seq: int | None, timeout: float, clock: Callable[[], float] = time.monotonic) -> Any:
+        """The reply to command `seq` (None: the ready pose); TimeoutError after `timeout` s of `clock`."""
+        deadline = clock() + timeout
         while True:
             try:
                 message = self._up.get(timeout=0.05)
@@ -284,7 +304,7 @@ class Controller:
                     raise NinjaError(self._fault) from None
                 message = None
             if message is None or not self._take(message):
-                if time.monotonic() > deadline:
+                if clock() > deadline:
                     raise TimeoutError
                 continue
             if isinstance(message, Halted | Failed):
@@ -301,6 +321,23 @@ class Controller:
             self._drain()
             self._proc.join(0.02)
         self._drain()
+
+
+class _TwinClock:
+    """The twin's time as the main process reads it: the control loop's ticks × `dt`, and infinity
+    once the loop has not ticked for `TWIN_STALL_S` of wall time (a hung loop still times out)."""
+
+    def __init__(self, ticks: Any, dt: float) -> None:
+        self.ticks, self.dt = ticks, dt
+        self.last, self.seen = ticks.value, time.monotonic()
+
+    def __call__(self) -> float:
+        n, now = self.ticks.value, time.monotonic()
+        if n != self.last:
+            self.last, self.seen = n, now
+        elif now - self.seen > TWIN_STALL_S:
+            return math.inf
+        return n * self.dt
 
 
 def _cat(arrays: list[np.ndarray], empty: tuple[int, ...]) -> np.ndarray:

@@ -60,12 +60,19 @@ class _Move:
 
 
 class _Loop:
-    """The control process's state; `run` is its whole life."""
+    """The control process's state; `run` is its whole life.
 
-    def __init__(self, config: DeployConfig, link: tuple, parent_pid: int) -> None:
+    `simulated` (the digital twin): the loop also counts the sensor's silence in its own ticks,
+    the twin's clock (see `controller`), and stops after `[sensor] watchdog_s` of it; the
+    client's wall-clock watchdog is then only the backstop for a hung twin."""
+
+    def __init__(self, config: DeployConfig, link: tuple, parent_pid: int, simulated: bool = False) -> None:
         self.config = config
-        self.commands, self.up, self.stop_event, self.closing, self.reason = link
+        self.commands, self.up, self.stop_event, self.closing, self.reason, self.ticks = link
         self.parent = parent_pid
+        self.simulated = simulated
+        self.tick = 0
+        self.heard = (-1, 0)  # (samples received, at which tick): when the sensor was last heard
         self.rate = config.robot.rate_hz
         self.dt = 1.0 / self.rate
         self.workspace = Workspace(config.workspace)
@@ -134,6 +141,10 @@ class _Loop:
             return "stop", self.signalled
         if self.sensor is not None and self.sensor.fault.is_set():
             return "fault", self.sensor.fault_reason or "the sensor reported a fault"
+        if self.simulated and self.sensor is not None:
+            silent = self._twin_silence()
+            if silent > self.config.sensor["watchdog_s"]:
+                return "fault", f"sensor silent for {silent * 1000:.0f} ms of the twin's clock"
         if len(self.periods) == PACE_WINDOW and np.mean(self.periods) < PACE_TOO_FAST * self.dt:
             return "fault", (
                 f"the control loop ticks at {1 / np.mean(self.periods):.0f} Hz, faster than the "
@@ -141,10 +152,20 @@ class _Loop:
             )
         return None
 
+    def _twin_silence(self) -> float:
+        """Seconds of the twin's clock since the sensor's last sample."""
+        assert self.sensor is not None
+        received = self.sensor.stats().received
+        if received != self.heard[0]:
+            self.heard = (received, self.tick)
+        return (self.tick - self.heard[1]) * self.dt
+
     def _tick_forever(self) -> None:
         assert self.backend is not None
         while True:
             t_cycle = self.backend.initPeriod()
+            self.tick += 1
+            self.ticks.value = self.tick
             now = time.perf_counter()
             period = now - self.last_tick
             self.last_tick = now
@@ -299,7 +320,9 @@ def control_process(
     sensor_factory: Callable[[], SensorLike] | None,
     link: tuple,
     parent_pid: int,
+    simulated: bool = False,
 ) -> None:
     """The control process's entry point (module level, so that spawn can find it). `link` holds the
-    command pipe's reading end, the reply queue, the stop and closing events and the stop reason."""
-    _Loop(config, link, parent_pid).run(backend_factory, sensor_factory)
+    command pipe's reading end, the reply queue, the stop and closing events, the stop reason and
+    the tick count (the twin's clock)."""
+    _Loop(config, link, parent_pid, simulated).run(backend_factory, sensor_factory)
