@@ -122,8 +122,9 @@ class Store:
         """Open a committed version read-only, validating its schema.
 
         `verify` also decodes and hashes every array against the committed manifest, as `data
-        verify` does (about 0.1-0.2 s a quick-preset version): stages verify what they read, so a
-        flipped byte or a truncated chunk is one line, not a silent wrong result or a traceback."""
+        verify` does (20-70 ms a quick-preset version, docs/benchmarks.md): stages verify what
+        they read, so a flipped byte or a truncated chunk is one line, not a silent wrong result
+        or a traceback."""
         kind, version = self.resolve(ref)
         if expect_kind is not None and kind != expect_kind:
             raise RefError(f"{ref}: is a '{kind}' dataset, this needs '{expect_kind}'")
