@@ -271,7 +271,7 @@ def run(
         for n, (core_index, contour, angle) in enumerate(plan):
             key = f"cut{n:04d}"
             if key in done:
-                cuts.append(_load_cut(run_dir, key))
+                cuts.append(_load_cut(run_dir, key, scene))
                 resumed += 1
                 continue
             if not started:  # at the first cut to make: a run whose cuts were all saved moves nothing
@@ -369,10 +369,10 @@ def _save_cut(run_dir: RunDir, key: str, cut: Cut) -> None:
     run_dir.save_part(key, arrays, meta)
 
 
-def _load_cut(run_dir: RunDir, key: str) -> Cut:
+def _load_cut(run_dir: RunDir, key: str, scene: SceneConfig) -> Cut:
     arrays, meta = run_dir.load_part(key)
     episode = episode_from(
-        {k.removeprefix("episode_"): v for k, v in arrays.items() if k.startswith("episode_")}
+        {k.removeprefix("episode_"): v for k, v in arrays.items() if k.startswith("episode_")}, scene
     )
     moves = {k: v for k, v in arrays.items() if k.startswith("move_")}
     log: dict[str, Any] = {k: v for k, v in arrays.items() if k.startswith(("tick_", "sensor_"))}

@@ -303,7 +303,8 @@ def write_evaluation(
     """Stack the episodes (method-major, then split, then core) into the ReplayBuffer layout."""
     methods, splits = request.methods, request.splits
     order = sorted(results, key=lambda r: (methods.index(r.method), splits.index(r.split), r.core))
-    write_episodes(w, [episode_from(r.arrays) for r in order], OUTCOMES, cores.image.resolution)
+    eps = [episode_from(r.arrays, cores.scene) for r in order]
+    write_episodes(w, eps, OUTCOMES, cores.image.resolution)
     w.array("meta/core_index", np.array([r.core for r in order], np.int64), compress=False)
     w.array("meta/split", np.array([splits.index(r.split) for r in order], np.int8), compress=False)
     w.array("meta/method", np.array([methods.index(r.method) for r in order], np.int8), compress=False)

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 import shapely
 
+from ninja_cli import kinematics
 from ninja_cli.config import SceneConfig
+from ninja_cli.datasets.episodes import episode_arrays, episode_from
 from ninja_cli.errors import NinjaError
 from ninja_cli.evaluation.closed_loop import (
     FORWARD,
@@ -116,6 +118,36 @@ def test_early_collision_retracts_only_to_the_start() -> None:
     np.testing.assert_allclose(ep.poses[3], [*SCENE.knife_start, 0.0])
 
 
+class Weaving:
+    """Turns the blade and weaves the travel direction, so every action differs from its pose's."""
+
+    name, adaptive = "weave", True
+
+    def reset(self, n: int) -> None:
+        self.actions: list[np.ndarray] = []
+
+    def act(self, obs):
+        s = obs.step.astype(float)
+        self.actions.append(np.stack([0.3 * np.sin(s), 0.4 * np.cos(0.7 * s)], 1))
+        return self.actions[-1]
+
+
+def test_each_row_records_the_action_that_reached_its_pose() -> None:
+    method = Weaving()
+    (ep,) = run_episodes(method, ScriptedEnv([{6, 30}]), no_estimate, [None], SCENE)
+    assert (ep.move == RETRACT).sum() == 6 + 8 and np.isfinite(ep.actions).all()  # to the start, then R_dis
+    # forward rows: exactly what the method returned, in order
+    np.testing.assert_array_equal(ep.actions[ep.move == FORWARD], np.concatenate(method.actions))
+    before = np.concatenate([kinematics.start_pose(SCENE)[None], ep.poses[:-1]])
+    np.testing.assert_allclose(kinematics.step(before, ep.actions, SCENE.step_length), ep.poses, atol=1e-12)
+    assert (np.abs(ep.actions[ep.move == RETRACT, 1]) > np.pi / 2).all()  # back up the path
+    # a part saved before parts held actions gets the same ones from its poses (θ_v up to 2π)
+    old = {k: v for k, v in episode_arrays(ep).items() if k != "actions"}
+    derived = episode_from(old, SCENE).actions
+    np.testing.assert_allclose(derived[:, 0], ep.actions[:, 0], atol=1e-12)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (derived[:, 1] - ep.actions[:, 1]))), 0, atol=1e-9)
+
+
 def test_non_adaptive_methods_never_see_tolerance() -> None:
     method = StraightDown()
     method.adaptive = False
@@ -187,6 +219,7 @@ def _episode(poses, moves, collision=None, energy=None, outcome="complete", stop
     m = len(moves)
     return Episode(
         np.asarray(poses, float),
+        np.zeros((m, 2)),
         np.asarray(moves, np.int8),
         np.zeros(m, bool) if collision is None else np.asarray(collision),
         np.full((m, 2), np.nan),

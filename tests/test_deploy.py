@@ -23,6 +23,7 @@ from ninja_cli.hardware.calibration import load_config
 from ninja_cli.hardware.protocol import write_key
 from ninja_cli.store import Store
 from stages import deploy
+from tests.replay_buffer_rules import check_episode_dataset
 
 ROBONINJA = str(Path(sys.executable).with_name("roboninja"))
 
@@ -133,6 +134,28 @@ def test_twin_deploy_through_a_separate_sensor_server(store: Store, twin, cli, t
     shown = cli("data", "show", summary["ref"], "--plot", picture, "--data-dir", store.root)
     assert shown.exit_code == 0, shown.output
     assert picture.stat().st_size > 10_000
+
+
+def test_the_runs_read_as_a_diffusion_policy_replay_buffer(store: Store, twin) -> None:
+    """Issue #19 §8: a deploy's rows carry data/action as evaluate's do (one episode writer), read
+    by the rules of diffusion_policy's ReplayBuffer and SequenceSampler."""
+    _, config_path = twin
+    config = load_config(config_path)
+    from ninja_cli.datasets.coreset import CoreSet
+
+    scene = CoreSet(store.open("cores@latest")).scene
+    summary = deploy.run(
+        store,
+        "sim",
+        config,
+        controller_factory=_controller_factory(config, scene),
+        cores_ref="cores@latest",
+        indices=[0],
+        loop=LoopConfig(max_moves=40),
+    )
+    ds = store.open(summary.ref, expect_kind="runs")
+    assert ds.attrs["schema"] == {"name": "roboninja.runs", "version": 2}
+    assert check_episode_dataset(ds.path, ds.attrs["scene"]) == ds.group["data/pose"].shape[0]
 
 
 def test_sensor_server_killed_mid_cut_stops_within_300_ms(store: Store, twin) -> None:

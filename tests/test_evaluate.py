@@ -24,7 +24,9 @@ from ninja_cli.evaluation.episode_metrics import bootstrap_interval
 from ninja_cli.evaluation.factory import METHODS
 from ninja_cli.learning.nets.unet import UNet, UNetConfig
 from ninja_cli.store import Store, writer
+from ninja_cli.store.hashing import manifest_hash
 from ninja_cli.store.runs import RUNS_DIR
+from tests.replay_buffer_rules import check_episode_dataset
 from tests.test_cli import one_line_error
 
 KEYS = {"completion", "cut_mass", "collision_ratio", "energy_mean", "energy_max", "episodes"}
@@ -95,6 +97,45 @@ def test_geometric_env_reuses_an_identical_evaluation_and_writes_a_report(
     assert "[" in text.stdout  # the terminal table prints the intervals
     md = Path(first["tables"][0]).read_text()
     assert "bootstrap" in md and "] |" in md
+
+
+def _as_schema_1(path: Path) -> None:
+    """Make a committed evaluation what roboninja wrote before data/action: schema 1, no array."""
+    shutil.rmtree(path / "data" / "action")  # its files are read-only, its folders not
+    for name in (".zattrs", ".zmetadata"):
+        f = path / name
+        f.chmod(0o644)
+        doc = json.loads(f.read_text())
+        if name == ".zmetadata":
+            doc["metadata"] = {k: v for k, v in doc["metadata"].items() if not k.startswith("data/action/")}
+        attrs = doc if name == ".zattrs" else doc["metadata"][".zattrs"]
+        del attrs["manifest"]["data/action"]
+        attrs["content_hash"] = manifest_hash(attrs["manifest"])
+        attrs["schema"]["version"] = 1
+        f.write_text(json.dumps(doc))
+
+
+def test_the_evaluation_reads_as_a_diffusion_policy_replay_buffer(cli, store: Store) -> None:
+    """Issue #19 §8: every row's data/action beside its data/pose, read by the rules of
+    diffusion_policy's ReplayBuffer and SequenceSampler (tests/replay_buffer_rules.py: why not
+    the library itself); an evaluation from before data/action still opens and verifies, and is
+    evaluated again rather than reused."""
+    args = ("evaluate", *GEOMETRIC, "--methods", "greedy,roboninja", "--split", "eval")
+    first = cli.json(*args, "--data-dir", store.root)
+    ds = store.open(first["ref"], expect_kind="evaluation")
+    assert ds.attrs["schema"] == {"name": "roboninja.evaluation", "version": 2}
+    assert check_episode_dataset(ds.path, ds.attrs["scene"]) == ds.group["data/pose"].shape[0]
+    move, action = ds.group["data/move"][:], ds.group["data/action"][:]
+    assert (move == 1).any() and (np.abs(action[move == 1, 1]) > np.pi / 2).all()  # retractions
+    _as_schema_1(ds.path)
+    old = store.open(first["ref"], expect_kind="evaluation", verify=True)
+    assert "action" not in old.group["data"]
+    verified = cli("data", "verify", first["ref"], "--data-dir", store.root)
+    assert verified.exit_code == 0, verified.output
+    again = cli.json(*args, "--data-dir", store.root)
+    assert not again["reused"] and again["ref"] != first["ref"] and again["table"] == first["table"]
+    new = store.open(again["ref"], expect_kind="evaluation")
+    assert check_episode_dataset(new.path, new.attrs["scene"]) == len(move)
 
 
 @settings(max_examples=40, deadline=None)

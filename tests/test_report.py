@@ -154,7 +154,7 @@ def write_evaluation(store: Store, cores: CoreSet, methods: list[str] = METHODS)
     scene = cores.scene
     picks = [("eval", i) for i in cores.indices("eval")[:2]] + [("ood", i) for i in cores.indices("ood")[:2]]
     splits = ["eval", "ood"]
-    rows: dict[str, list] = {k: [] for k in ("pose", "move", "collision", "contact")}
+    rows: dict[str, list] = {k: [] for k in ("pose", "action", "move", "collision", "contact")}
     meta: dict[str, list] = {k: [] for k in ("ends", "core", "split", "method", "outcome", "stop", "metrics")}
     est_masks, est_episode, est_move = [], [], []
     for m, method in enumerate(methods):
@@ -165,6 +165,8 @@ def write_evaluation(store: Store, cores: CoreSet, methods: list[str] = METHODS)
             n = len(script.moves)
             collided = np.flatnonzero(script.collisions)
             rows["pose"] += script.poses
+            path = np.vstack([kinematics.start_pose(scene), script.poses])
+            rows["action"] += kinematics.actions_from_poses(path).tolist()
             rows["move"] += script.moves
             rows["collision"] += script.collisions
             rows["contact"] += script.contacts
@@ -186,6 +188,7 @@ def write_evaluation(store: Store, cores: CoreSet, methods: list[str] = METHODS)
     n_moves = len(rows["move"])
     with writer(store, "evaluation", stage="test", params={}, parents=[cores.dataset]) as w:
         w.array("data/pose", np.array(rows["pose"]))
+        w.array("data/action", np.array(rows["action"]))
         w.array("data/move", np.array(rows["move"], np.int8))
         w.array("data/collision", np.array(rows["collision"], bool))
         w.array("data/contact", np.array(rows["contact"]))

@@ -23,6 +23,7 @@ from ninja_cli.store import Store, parse_ref, writer
 from ninja_cli.store.attrs import json_safe
 from ninja_cli.store.commit import STAGING_DIR
 from ninja_cli.store.inspect import lineage, verify_version
+from ninja_cli.store.schemas import COMMON_ATTRS, EVALUATION, validate_group
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -194,6 +195,25 @@ def test_older_schema_names_the_command_to_regenerate(tmp_path: Path) -> None:
     _edit_attrs(tmp_path / "cores" / "v1", lambda a: a["schema"].update(version=0))
     with pytest.raises(SchemaError, match=r"older schema cores/0.*roboninja gen-cores"):
         Store(tmp_path).open("cores@v1")
+
+
+def test_an_older_schema_still_reads_without_the_arrays_added_since(tmp_path: Path) -> None:
+    """evaluation/1 has no data/action (added in /2): it opens; a /2 or a new write without it does not."""
+    group = zarr.open_group(str(tmp_path / "g"), mode="w", zarr_format=2)
+    for path, spec in EVALUATION.arrays.items():
+        if path != "data/action":
+            group.create_array(path, shape=(0,) * spec.ndim, dtype=spec.dtype)
+    group.attrs.update(dict.fromkeys(COMMON_ATTRS + EVALUATION.attrs, 0))
+    group.attrs["schema"] = {"name": EVALUATION.name, "version": 1}
+    validate_group(group, "evaluation", "old")
+    group.attrs["schema"] = {"name": EVALUATION.name, "version": 2}
+    with pytest.raises(SchemaError, match="missing array 'data/action'"):
+        validate_group(group, "evaluation", "new")
+    with pytest.raises(SchemaError, match="missing array 'data/action'"):
+        validate_group(group, "evaluation", "staged", committed=False)
+    group.attrs["schema"] = {"name": EVALUATION.name, "version": 0}
+    with pytest.raises(SchemaError, match="older schema evaluation/0, this roboninja reads evaluation/1, "):
+        validate_group(group, "evaluation", "older")
 
 
 def test_missing_array_is_a_schema_error(tmp_path: Path) -> None:

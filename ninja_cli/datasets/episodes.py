@@ -5,9 +5,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from ninja_cli import kinematics
+from ninja_cli.config import SceneConfig
 from ninja_cli.evaluation.closed_loop import OUTCOMES, Episode
 
-EPISODE_ARRAYS = ("poses", "move", "collision", "contact", "energy", "tolerance", "masks", "mask_moves")
+EPISODE_ARRAYS = (
+    "poses",
+    "actions",
+    "move",
+    "collision",
+    "contact",
+    "energy",
+    "tolerance",
+    "masks",
+    "mask_moves",
+)
 
 
 def episode_arrays(ep: Episode) -> dict[str, np.ndarray]:
@@ -17,9 +29,15 @@ def episode_arrays(ep: Episode) -> dict[str, np.ndarray]:
     }
 
 
-def episode_from(arrays: dict[str, np.ndarray]) -> Episode:
+def episode_from(arrays: dict[str, np.ndarray], scene: SceneConfig) -> Episode:
+    """An episode from its parts; one saved before parts held actions (an interrupted run resumed
+    by a newer roboninja) gets them from its poses: every move is one step from the row before,
+    the first from the scene's start."""
+    if "actions" not in arrays:
+        path = np.concatenate([kinematics.start_pose(scene)[None], arrays["poses"]])
+        arrays = arrays | {"actions": kinematics.actions_from_poses(path)}
     return Episode(
-        **{k: arrays[k] for k in EPISODE_ARRAYS if k not in ("outcome", "stop")},
+        **{k: arrays[k] for k in EPISODE_ARRAYS},
         outcome=OUTCOMES[int(arrays["outcome"])],
         stop=int(arrays["stop"]),
     )
@@ -29,6 +47,7 @@ def write_episodes(w, eps: list[Episode], outcomes: tuple[str, ...], resolution:
     """The executor's rows of every episode in the ReplayBuffer layout, and its estimates (shared by
     `evaluation` and `runs`)."""
     w.array("data/pose", np.concatenate([e.poses for e in eps]))
+    w.array("data/action", np.concatenate([e.actions for e in eps]))
     w.array("data/move", np.concatenate([e.move for e in eps]))
     w.array("data/collision", np.concatenate([e.collision for e in eps]))
     w.array("data/contact", np.concatenate([e.contact for e in eps]))

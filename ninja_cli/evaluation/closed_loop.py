@@ -76,6 +76,7 @@ class Episode:
     """One executed episode, one row per move (see the `evaluation` schema)."""
 
     poses: np.ndarray  # (M, 3) the pose each move reached
+    actions: np.ndarray  # (M, 2) the (θ_k, θ_v) each move executed: the method's, or a retraction's
     move: np.ndarray  # (M,) FORWARD or RETRACT
     collision: np.ndarray  # (M,) bool
     contact: np.ndarray  # (M, 2)
@@ -92,7 +93,7 @@ class _State:
     path: list[np.ndarray]
     tolerance: np.ndarray
     rows: dict[str, list] = field(
-        default_factory=lambda: {k: [] for k in ("pose", "move", "col", "contact", "energy", "tol")}
+        default_factory=lambda: {k: [] for k in ("pose", "action", "move", "col", "contact", "energy", "tol")}
     )
     contacts: list[np.ndarray] = field(default_factory=list)
     retract_left: int = 0
@@ -103,15 +104,24 @@ class _State:
     mask_moves: list[int] = field(default_factory=list)
 
     def record(
-        self, pose: np.ndarray, move: int, collision: bool, contact: np.ndarray, energy: float, tol: float
+        self,
+        pose: np.ndarray,
+        action: np.ndarray,
+        move: int,
+        collision: bool,
+        contact: np.ndarray,
+        energy: float,
+        tol: float,
     ) -> None:
-        for key, value in zip(self.rows, (pose, move, collision, contact, energy, tol), strict=True):
+        values = (pose, action, move, collision, contact, energy, tol)
+        for key, value in zip(self.rows, values, strict=True):
             self.rows[key].append(value)
 
     def episode(self) -> Episode:
         n = len(self.rows["move"])
         return Episode(
             np.array(self.rows["pose"], np.float64).reshape(n, 3),
+            np.array(self.rows["action"], np.float64).reshape(n, 2),
             np.array(self.rows["move"], np.int8),
             np.array(self.rows["col"], bool),
             np.array(self.rows["contact"], np.float64).reshape(n, 2),
@@ -163,6 +173,7 @@ class ClosedLoop:
             forward = active & np.array([s.retract_left == 0 for s in states])
             current = np.stack([s.path[-1] for s in states])
             targets = current.copy()
+            executed = np.zeros((n, 2))
             step = np.array([len(s.path) - 1 for s in states])
             tol = np.array([s.tolerance[len(s.path) - 1] if method.adaptive else 0.0 for s in states])
             rows = np.nonzero(forward)[0]
@@ -178,8 +189,11 @@ class ClosedLoop:
                 )
                 actions = np.asarray(method.act(obs), np.float64)
                 targets[rows] = kinematics.step(current[rows], actions, scene.step_length)
+                executed[rows] = actions
             for b in np.nonzero(active & ~forward)[0]:
                 targets[b] = states[b].path[-2]
+                # one step_length back up the path: an action in the same convention, |θ_v| > π/2
+                executed[b] = kinematics.actions_from_poses(np.stack([current[b], targets[b]]))[0]
             result = env.move(targets, active, forward)
             moves += 1
             collided = []
@@ -189,6 +203,7 @@ class ClosedLoop:
                 hit = bool(result.collision[b]) and is_forward
                 s.record(
                     targets[b],
+                    executed[b],
                     FORWARD if is_forward else RETRACT,
                     hit,
                     result.contact[b],

@@ -30,6 +30,7 @@ COMMON_ATTRS = (
 class ArraySpec:
     dtype: str  # numpy dtype name, e.g. "float64"
     ndim: int
+    since: int = 1  # the schema version that added it: older versions still read lack it
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class Schema:
     version: int
     arrays: dict[str, ArraySpec]
     attrs: tuple[str, ...] = ()
+    older: tuple[int, ...] = ()  # older versions still read: they differ only by arrays added since
     regenerate: str = ""  # the command that writes this kind, named in error messages
     description: str = ""
 
@@ -142,10 +144,15 @@ POLICY = Schema(
 
 EVALUATION = Schema(
     kind="evaluation",
-    version=1,
+    version=2,
+    older=(1,),
     arrays={
         # one episode per (method, core), ReplayBuffer layout: one row per executed move
         "data/pose": ArraySpec("float64", 2),  # (N, 3) the pose each move reached, retractions included
+        # (N, 2) the action (θ_k, θ_v) that reached it: step(previous pose, action) = pose, the
+        # previous pose of an episode's first row being the scene's start; the method's on
+        # forward moves, the executor's retraction (|θ_v| > π/2) where data/move is 1; never NaN
+        "data/action": ArraySpec("float64", 2, since=2),
         "data/move": ArraySpec("int8", 1),  # (N,) 0 forward, 1 retract
         "data/collision": ArraySpec("bool", 1),  # (N,) the blade met the core on this move
         "data/contact": ArraySpec("float64", 2),  # (N, 2) where (NaN on moves without collision)
@@ -171,10 +178,12 @@ EVALUATION = Schema(
 
 RUNS = Schema(
     kind="runs",
-    version=1,
+    version=2,
+    older=(1,),
     arrays={
         # one episode per cut (core × cut angle), ReplayBuffer layout: one row per executed move
         "data/pose": ArraySpec("float64", 2),  # (N, 3) the scene pose the executor asked for
+        "data/action": ArraySpec("float64", 2, since=2),  # (N, 2) the action that asked for it, as evaluation
         "data/commanded": ArraySpec("float64", 2),  # (N, 6) the robot pose sent (x, y, z m; rotation vector)
         "data/measured": ArraySpec("float64", 2),  # (N, 6) the measured TCP pose when the move ended
         "data/status": ArraySpec("int8", 1),  # (N,) index into attrs["statuses"]
@@ -251,18 +260,22 @@ def validate_group(group: zarr.Group, kind: str, where: str, *, committed: bool 
         if tag.get("name") != schema.name:
             raise SchemaError(f"{where}: holds a {tag.get('name')!r} dataset, expected {schema.name!r}")
         found = tag.get("version")
-        if found != schema.version:
+        if found != schema.version and found not in schema.older:
             age = "older" if isinstance(found, int) and found < schema.version else "different"
+            reads = ", ".join(f"{schema.kind}/{v}" for v in (*schema.older, schema.version))
             raise SchemaError(
                 f"{where}: written with {age} schema {schema.kind}/{found}, this roboninja reads "
-                f"{schema.kind}/{schema.version}; regenerate it with `{schema.regenerate}`"
+                f"{reads}; regenerate it with `{schema.regenerate}`"
             )
         missing = [key for key in COMMON_ATTRS + schema.attrs if key not in attrs]
     else:
+        found = schema.version
         missing = [key for key in schema.attrs if key not in attrs]
     if missing:
         raise SchemaError(f"{where}: missing attribute(s) {', '.join(missing)}")
     for path, spec in schema.arrays.items():
+        if spec.since > found:
+            continue
         try:
             node = group[path]
         except KeyError:

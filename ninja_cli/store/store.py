@@ -18,7 +18,7 @@ import zarr
 from ninja_cli.errors import CorruptDataError, RefError, SchemaError, StoreError
 from ninja_cli.store.hashing import problems
 from ninja_cli.store.refs import KIND_RE, Ref, parse_ref
-from ninja_cli.store.schemas import validate_group
+from ninja_cli.store.schemas import schema_for, validate_group
 
 _VERSION_DIR = re.compile(r"^v([1-9][0-9]*)$")
 
@@ -188,9 +188,19 @@ def find_matching(
     store: Store, kind: str, stage: str, params: dict[str, Any], parents: list[Dataset]
 ) -> Dataset | None:
     """The newest committed version of `kind` that `stage` made from these parents with these
-    parameters (compared as stored JSON), or None: how a pipeline skips work already done."""
+    parameters (compared as stored JSON), or None: how a pipeline skips work already done. Only a
+    version of the current schema counts: an older one still reads, but lacks what a run writes now
+    (an `evaluation`/1 has no data/action)."""
     from ninja_cli.store.attrs import json_safe
 
     want_params = json.loads(json.dumps(json_safe(params)))
     want_parents = [p.as_parent() for p in parents]
-    return store.newest(kind, skip_unreadable=True, stage=stage, params=want_params, parents=want_parents)
+    current = schema_for(kind).version
+    return store.newest(
+        kind,
+        lambda ds: ds.attrs["schema"]["version"] == current,
+        skip_unreadable=True,
+        stage=stage,
+        params=want_params,
+        parents=want_parents,
+    )
