@@ -95,21 +95,7 @@ def _controller_factory(config, scene):
 def test_twin_deploy_through_a_separate_sensor_server(store: Store, twin, cli, tmp_path: Path) -> None:
     _, config_path = twin
     result = subprocess.run(
-        [
-            ROBONINJA,
-            "deploy",
-            "--robot",
-            "sim",
-            "--config",
-            str(config_path),
-            "--data-dir",
-            str(store.root),
-            "--index",
-            "0",
-            "--max-moves",
-            "120",
-            "--json",
-        ],
+        _deploy_command(store, config_path, "--index", "0", "--max-moves", "120", "--json"),
         capture_output=True,
         text=True,
         timeout=300,
