@@ -29,7 +29,6 @@ from ninja_cli.learning.nets.hub import (
     PAPER_URL,
     WEIGHTS_FILE,
     check_config,
-    flatten,
     read_config,
     write_file,
     write_json,
@@ -37,6 +36,7 @@ from ninja_cli.learning.nets.hub import (
 )
 from ninja_cli.learning.nets.policy import PolicyNet, PolicyNetConfig
 from ninja_cli.learning.nets.unet import UNet, UNetConfig
+from ninja_cli.store.attrs import flatten
 from ninja_cli.store.commit import DatasetWriter
 from ninja_cli.store.hashing import values_digest
 from ninja_cli.store.store import Dataset, Store

@@ -39,3 +39,14 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [json_safe(v) for v in value]
     raise ValueError(f"cannot store {type(value).__name__} in dataset attributes")
+
+
+def flatten(tree: dict[str, Any], sep: str = ".", prefix: str = "") -> dict[str, Any]:
+    """Nested dicts as one level, keys joined by `sep` (config checks, TensorBoard's hparams)."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out |= flatten(value, sep, f"{prefix}{key}{sep}")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out

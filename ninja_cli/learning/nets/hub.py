@@ -25,6 +25,7 @@ from huggingface_hub import PyTorchModelHubMixin, hf_hub_download
 from ninja_cli import images
 from ninja_cli.errors import InputFileError
 from ninja_cli.kinematics import BLADE_HEIGHT
+from ninja_cli.store.attrs import flatten
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -45,17 +46,6 @@ def input_constants() -> dict[str, Any]:
         },
         "core_threshold": images.CORE_THRESHOLD,
     }
-
-
-def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested dicts as one level with dotted keys."""
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            out |= flatten(value, f"{prefix}{key}.")
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def check_config(config: dict[str, Any], kind: str, architecture: str, where: str) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ninja_cli.errors import NinjaError
+from ninja_cli.store.attrs import flatten
 
 
 class TrainingLog:
@@ -33,24 +34,13 @@ class TrainingLog:
         """Nested `params` and `metrics` flattened to `a/b` keys; only numbers, strings and bools
         are kept, as TensorBoard's hparams plugin takes nothing else."""
         if self.writer is not None:
-            kept = {k: v for k, v in flatten(params).items() if isinstance(v, (bool, int, float, str))}
-            scores = {f"final/{k}": float(v) for k, v in flatten(metrics).items() if _number(v)}
+            kept = {k: v for k, v in flatten(params, "/").items() if isinstance(v, (bool, int, float, str))}
+            scores = {f"final/{k}": float(v) for k, v in flatten(metrics, "/").items() if _number(v)}
             self.writer.add_hparams(kept, scores, run_name=".")
 
 
 def _number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    flat: dict[str, Any] = {}
-    for key, value in tree.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            flat |= flatten(value, f"{name}/")
-        else:
-            flat[name] = value
-    return flat
 
 
 @contextlib.contextmanager
