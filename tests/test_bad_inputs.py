@@ -14,6 +14,7 @@ import typer
 from ninja_cli.cli import app
 from ninja_cli.store import Store
 from ninja_cli.store.runs import RUNS_DIR
+from tests.test_cli import one_line_error
 
 BAD = "/etc/hostname/below-a-file"  # a path under a file: no folder can be made there
 NO_DATA_DIR = {("sim", "bench")}  # commands without a store
@@ -134,9 +135,5 @@ def test_a_bad_value_is_one_line_and_changes_nothing(cli, store: Store, case: tu
     if "--data-dir" not in args and _command_of(case) not in NO_DATA_DIR and case[0] != "sensor":
         args += ["--data-dir", str(store.root)]
     before = _snapshot(store.root)
-    result = cli(*args)
-    lines = [line for line in result.output.splitlines() if line.strip()]
-    assert result.exit_code == 2, result.output
-    assert len(lines) == 1 and lines[0].startswith("error:"), result.output
-    assert "Traceback" not in result.output
+    one_line_error(cli(*args))
     assert _snapshot(store.root) == before

@@ -15,6 +15,7 @@ from ninja_cli.errors import CorruptDataError, InputFileError
 from ninja_cli.learning.nets.training import TrainConfig, fit
 from ninja_cli.store import Store
 from ninja_cli.store.runs import RUNS_DIR
+from tests.test_cli import one_line_error
 
 
 @pytest.fixture()
@@ -44,16 +45,6 @@ def _flip(chunk: Path) -> None:
     chunk.write_bytes(bytes(data))
 
 
-def _one_line_error(result, *needles: str) -> str:
-    assert result.exit_code == 2, result.output
-    lines = [line for line in result.output.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), result.output
-    assert "Traceback" not in result.output
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-    return lines[0]
-
-
 def _evaluate(cli, store: Store, method: str = "roboninja"):
     return cli(
         "evaluate", "--preset", "tiny", "--env", "geometric", "--methods", method,
@@ -65,7 +56,7 @@ def test_a_flipped_byte_in_the_estimator_stops_evaluate(cli, store: Store) -> No
     path, chunk = _first_chunk(store, "estimator@latest", "weights/")
     _flip(chunk)
     ref = store.open("estimator@latest").ref
-    _one_line_error(_evaluate(cli, store), ref, path, "roboninja data verify")
+    one_line_error(_evaluate(cli, store), ref, path, "roboninja data verify")
     assert not store.versions("evaluation")
 
 
@@ -73,24 +64,23 @@ def test_a_flipped_byte_in_a_policy_stops_evaluate_and_export(cli, store: Store,
     ds = store.newest("policy", kind="adaptive")
     path, chunk = _first_chunk(store, ds.ref, "weights/")
     _flip(chunk)
-    _one_line_error(_evaluate(cli, store), ds.ref, path)
+    one_line_error(_evaluate(cli, store), ds.ref, path)
     out = tmp_path / "export"
-    _one_line_error(cli("data", "export", ds.ref, out, "--data-dir", store.root), ds.ref, path)
+    one_line_error(cli("data", "export", ds.ref, out, "--data-dir", store.root), ds.ref, path)
     assert not (out / "model.safetensors").exists()
 
 
 def test_a_truncated_weight_chunk_is_one_line_not_a_reshape_traceback(cli, store: Store) -> None:
     path, chunk = _first_chunk(store, "estimator@latest", "weights/")
     chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
-    _one_line_error(_evaluate(cli, store), path, "cannot be decoded")
+    one_line_error(_evaluate(cli, store), path, "cannot be decoded")
 
 
 def test_a_corrupt_cores_chunk_stops_the_stages_that_read_it(cli, store: Store) -> None:
     ref = store.open("cores@latest").ref
     path, chunk = _first_chunk(store, ref, "")
     _flip(chunk)
-    line = _one_line_error(_evaluate(cli, store, "greedy"), f"{ref} is corrupt", path)
-    assert "roboninja data verify" in line
+    one_line_error(_evaluate(cli, store, "greedy"), f"{ref} is corrupt", path, "roboninja data verify")
     with pytest.raises(CorruptDataError):
         store.open(ref, verify=True)
 
