@@ -122,16 +122,22 @@ def estimator(preset: Preset) -> EstimatorSettings:
 
 
 def policy(preset: Preset) -> PolicySettings:
-    """quick trains 1 200 steps of 128 (150 k samples, ~3.5 min on 2 cores) where the paper ran
-    1 000 epochs of 18 k samples; at the paper's lr 1e-4 that is far from converged (measured:
-    collision-free 0.875 at τ = 0.005 on the eval cores, 1.0 at 5e-4), so quick uses 5e-4."""
+    """quick trains 1 000 steps of 128 (128 k samples) where the paper ran 1 000 epochs of 18 k
+    samples; at the paper's lr 1e-4 that is far from converged (measured: collision-free 0.875 at
+    τ = 0.005 on the eval cores, 1.0 at 5e-4), so quick uses 5e-4. quick's encoder is half the
+    original's width (8 … 128 channels, 0.95 M parameters against 2.4 M): a training step costs
+    a third (0.26 against 0.81 s, batch 128, one AVX2 thread), and RoboNinja's closed loop cuts
+    the same (geometric env, tip rule, 50 + 50 cores: 0.829 / 0.828 against 0.821 / 0.827, all
+    complete; docs/benchmarks.md, session 11). Twice the steps at that width did not cut more."""
     from ninja_cli.learning.nets.training import TrainConfig
     from ninja_cli.learning.settings import PolicySettings
 
     if preset is Preset.tiny:
         return PolicySettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8))
     if preset is Preset.quick:
-        return PolicySettings(TrainConfig(epochs=10, steps_per_epoch=100, batch_size=128, lr=5e-4))
+        return PolicySettings(
+            TrainConfig(epochs=10, steps_per_epoch=100, batch_size=128, lr=5e-4), base_width=8, max_width=128
+        )
     return PolicySettings(TrainConfig(epochs=100, steps_per_epoch=1000, batch_size=32))
 
 

@@ -1,27 +1,34 @@
 """`roboninja train`: every stage between cores and deployable models, skipping work already done.
 
-optimize-demos → augment-tolerance (non-adaptive, adaptive) → train-estimator → train-policy
-(non-adaptive, the RL baseline, adaptive). A stage whose inputs and parameters match a
-committed version is not run again (like `dvc repro`): its version is reused, so a second
-identical call does no work and an interrupted one picks up where it stopped (each long
-supervised stage also resumes inside). The adaptive policy is trained last, so on a fresh store
-`policy@latest` is RoboNinja's policy; `roboninja evaluate` picks each method's policy by kind.
+optimize-demos → augment-tolerance (non-adaptive, adaptive) → train-policy (non-adaptive,
+adaptive), and train-estimator → train-policy (the RL baseline). A stage whose inputs and
+parameters match a committed version is not run again (like `dvc repro`): its version is
+reused, so a second identical call does no work and an interrupted one picks up where it
+stopped (each long stage also resumes inside). The adaptive policy is trained last, so on a
+fresh store `policy@latest` is RoboNinja's policy; `roboninja evaluate` picks each method's
+policy by kind.
 
-With `--workers` ≥ 2 on the CPU the non-adaptive and RL policies train side by side, one
-process and one torch thread each: SAC runs on one thread anyway (`train_rl.CPU_THREADS`), so
-sequentially the second core idled for the whole RL stage, a third of `roboninja train`.
+The stages form two chains that meet only at the end: the estimator needs nothing but the
+cores, and the RL baseline nothing but the cores and the estimator. With `--workers` ≥ 2 on
+the CPU the estimator → RL chain runs in its own process on one core (one torch thread: SAC
+is serial anyway, `train_rl.CPU_THREADS`) while this process optimizes the demos on the other
+workers and trains the non-adaptive policy; the adaptive one follows on every core once both
+chains are done. Run one after another, the second core idled through the RL stage and most
+of the estimator's (a torch thread beside a busy one gains little, docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
 
 from ninja_cli import presets
-from ninja_cli.compute.executors import run_jobs
+from ninja_cli.compute.executors import Executor
+from ninja_cli.compute.workers import spawn_manager, spawn_pool
 from ninja_cli.config import Precision, Preset
 from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.demos import DemoSet
@@ -46,14 +53,25 @@ class TrainSummary:
     seconds: float = 0.0
 
 
-POLICY_THREADS = 1  # each of the two policies trained side by side gets one core
+POLICY_THREADS = 1  # a policy trained beside the other chain gets one core
+
+
+def _store(root: str):
+    from ninja_cli.store import Store
+
+    return Store(root)
+
+
+def _estimator_row(est: train_estimator.EstimatorSummary) -> StageRow:
+    value = est.metrics["eval"]["iou"]["5"] if "eval" in est.metrics else None
+    return StageRow("train-estimator", est.ref, est.reused, est.seconds, "eval IoU k=5", value)
 
 
 def policy_job(
     name: str,
     root: str,
     cores_ref: str,
-    estimator_ref: str,
+    estimator_ref: str | None,
     data_ref: str | None,
     preset: Preset,
     precision: Precision,
@@ -62,19 +80,17 @@ def policy_job(
     progress,
     threads: int | None = None,
 ) -> StageRow:
-    """Train (or reuse) one policy and return its row. A job for `executors.run_jobs`, so the
-    non-adaptive and RL policies can train side by side in two processes; `threads` bounds
-    this process's torch threads (RL always runs on one, `train_rl.CPU_THREADS`)."""
-    from ninja_cli.store import Store
-
+    """Train (or reuse) one policy and return its row; `threads` bounds this process's torch
+    threads (RL always runs on one, `train_rl.CPU_THREADS`)."""
     if threads is not None:
         torch.set_num_threads(threads)
-    store = Store(root)
+    store = _store(root)
 
     def on_step(*message) -> None:
         progress.put(message)
 
     if name == "rl":
+        assert estimator_ref is not None
         rl = train_rl.run(
             store,
             cores_ref,
@@ -97,6 +113,113 @@ def policy_job(
     )
     free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free")
     return StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
+
+
+def estimator_chain(
+    root: str,
+    cores_ref: str,
+    estimator_ref: str | None,
+    preset: Preset,
+    precision: Precision,
+    device: str,
+    tensorboard: Path | None,
+    progress,
+    threads: int | None = None,
+) -> tuple[StageRow, StageRow]:
+    """train-estimator (or the given one) → the RL baseline on it: the chain that needs no demos,
+    so it can run in its own process beside them. `progress.put(message)` reports."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    store = _store(root)
+    if estimator_ref is not None:
+        given = store.open(estimator_ref, expect_kind="estimator")
+        est = train_estimator.EstimatorSummary(given.ref, 0.0, True, given.attrs["metrics"])
+    else:
+        est = train_estimator.run(
+            store,
+            cores_ref,
+            train_estimator.with_overrides(presets.estimator(preset), None, None, precision),
+            device=torch.device(device),
+            tensorboard=tensorboard,
+            on_step=lambda *message: progress.put(message),
+        )
+    rl = policy_job("rl", root, cores_ref, est.ref, None, preset, precision, device, tensorboard, progress)
+    return _estimator_row(est), rl
+
+
+def _demos_chain(
+    store,
+    cores_ds,
+    preset: Preset,
+    demo_settings: optimize_demos.RunSettings,
+    on_step: Progress | None,
+) -> tuple[list[StageRow], dict[str, str]]:
+    """optimize-demos → augment-tolerance for both policy kinds: rows and policy-data refs."""
+    optimize = presets.optimize(preset)
+    traj, sim, eval_sim = optimize.traj, optimize.sim, optimize.evaluation
+    t0 = time.perf_counter()
+    demos = optimize_demos.find_existing(store, cores_ds, traj, sim, eval_sim)
+    reused = demos is not None
+    if demos is None:
+        [result] = optimize_demos.run(store, cores_ds.ref, traj, sim, demo_settings, [], on_step, eval_sim)
+        demos = store.open(result.ref)
+    stats = DemoSet(demos).summary()
+    rows = [
+        StageRow(
+            "optimize-demos",
+            demos.ref,
+            reused,
+            time.perf_counter() - t0,
+            "mean cut",
+            stats["mean_cut_geometric"],
+        )
+    ]
+    data_refs = {}
+    for adaptive in (False, True):
+        name = "adaptive" if adaptive else "non_adaptive"
+        result = augment_tolerance.run(store, demos.ref, cores_ds.ref, presets.augment(preset, adaptive))
+        data_refs[name] = result.ref
+        rows.append(
+            StageRow(
+                f"augment-tolerance {name}",
+                result.ref,
+                result.reused,
+                result.seconds,
+                "tuples",
+                result.tuples,
+            )
+        )
+    return rows, data_refs
+
+
+class _Calls:
+    """`put(message)` calls `on_step(*message)`: a chain's progress when it runs in this process."""
+
+    def __init__(self, on_step: Progress | None) -> None:
+        self.on_step = on_step
+
+    def put(self, message: tuple) -> None:
+        if self.on_step:
+            self.on_step(*message)
+
+
+class _Relay:
+    """Forwards a worker's progress messages from a manager queue to `on_step`, from a thread,
+    while this process's main thread runs its own chain."""
+
+    def __init__(self, queue, on_step: Progress | None) -> None:
+        self.queue, self.on_step = queue, on_step
+        self.thread = threading.Thread(target=self._forward, daemon=True)
+        self.thread.start()
+
+    def _forward(self) -> None:
+        while (message := self.queue.get()) is not None:
+            if self.on_step:
+                self.on_step(*message)
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.thread.join()
 
 
 def run(
@@ -123,107 +246,65 @@ def run(
             image_of(given.attrs), cores.image, given.ref, f"the policies of {cores_ds.ref}"
         )
     summary = TrainSummary(cores_ds.ref)
-
-    def stage_progress(name: str, done: int, total: int = 7) -> None:
-        if on_step:
-            on_step("roboninja train", done, total, name)
-
-    stage_progress("optimize-demos", 0)
-    optimize = presets.optimize(preset)
-    traj, sim, eval_sim = optimize.traj, optimize.sim, optimize.evaluation
-    t0 = time.perf_counter()
-    demos = optimize_demos.find_existing(store, cores_ds, traj, sim, eval_sim)
-    reused = demos is not None
-    if demos is None:
-        [result] = optimize_demos.run(store, cores_ds.ref, traj, sim, demo_settings, [], on_step, eval_sim)
-        demos = store.open(result.ref)
-    stats = DemoSet(demos).summary()
-    summary.stages.append(
-        StageRow(
-            "optimize-demos",
-            demos.ref,
-            reused,
-            time.perf_counter() - t0,
-            "mean cut",
-            stats["mean_cut_geometric"],
-        )
-    )
-    data_refs = {}
-    for i, adaptive in enumerate((False, True)):  # adaptive last: it is `@latest`
-        name = "adaptive" if adaptive else "non_adaptive"
-        stage_progress(f"augment-tolerance {name}", 1 + i)
-        result = augment_tolerance.run(store, demos.ref, cores_ds.ref, presets.augment(preset, adaptive))
-        data_refs[name] = result.ref
-        summary.stages.append(
-            StageRow(
-                f"augment-tolerance {name}",
-                result.ref,
-                result.reused,
-                result.seconds,
-                "tuples",
-                result.tuples,
-            )
-        )
-    stage_progress("train-estimator", 3)
-    if given is not None:
-        est = train_estimator.EstimatorSummary(given.ref, 0.0, True, given.attrs["metrics"])
-    else:
-        est = train_estimator.run(
-            store,
-            cores_ds.ref,
-            train_estimator.with_overrides(presets.estimator(preset), None, None, precision),
-            device=device,
-            tensorboard=tensorboard,
-            on_step=on_step,
-        )
-    summary.stages.append(
-        StageRow(
-            "train-estimator",
-            est.ref,
-            est.reused,
-            est.seconds,
-            "eval IoU k=5",
-            est.metrics["eval"]["iou"]["5"],
-        )
-        if "eval" in est.metrics
-        else StageRow("train-estimator", est.ref, est.reused, est.seconds, "eval IoU k=5", None)
-    )
-    jobs = {
-        name: {
-            "name": name,
-            "root": str(store.root),
-            "cores_ref": cores_ds.ref,
-            "estimator_ref": est.ref,
-            "data_ref": data_refs.get(name),
-            "preset": preset,
-            "precision": precision,
-            "device": str(device),
-            "tensorboard": tensorboard,
-        }
-        for name in ("non_adaptive", "rl", "adaptive")
+    job = {
+        "root": str(store.root),
+        "cores_ref": cores_ds.ref,
+        "preset": preset,
+        "precision": precision,
+        "device": str(device),
+        "tensorboard": tensorboard,
     }
-    side_by_side = demo_settings.workers >= 2 and device.type == "cpu"
-    report = (lambda message: on_step(*message)) if on_step else None
-    if side_by_side:
-        stage_progress("train-policy non_adaptive + rl", 4)
-        rows = {
-            job["name"]: row
-            for job, row in run_jobs(
-                policy_job,
-                [{**jobs["non_adaptive"], "threads": POLICY_THREADS}, jobs["rl"]],
-                workers=2,
-                on_progress=report,
+    estimator_job = {**job, "estimator_ref": given.ref if given else None}
+
+    def stage_progress(name: str, done: int) -> None:
+        if on_step:
+            on_step("roboninja train", done, 3, name)
+
+    if demo_settings.workers >= 2 and device.type == "cpu":
+        # the estimator → RL chain on one core, in its own process; the demos on the others
+        stage_progress("optimize-demos ‖ train-estimator → rl", 0)
+        local = demo_settings.executor is Executor.local
+        demos_here = replace(demo_settings, workers=demo_settings.workers - 1) if local else demo_settings
+        threads = torch.get_num_threads()
+        with spawn_manager() as manager, spawn_pool(1) as pool:
+            relay = _Relay(manager.Queue(), on_step)
+            chain = pool.apply_async(
+                estimator_chain, kwds={**estimator_job, "progress": relay.queue, "threads": 1}
             )
-        }
-        summary.stages += [rows["non_adaptive"], rows["rl"]]
+            try:
+                demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demos_here, on_step)
+                torch.set_num_threads(POLICY_THREADS)
+                non_adaptive = policy_job(
+                    "non_adaptive",
+                    **job,
+                    estimator_ref=None,
+                    data_ref=data_refs["non_adaptive"],
+                    progress=_Calls(on_step),
+                )
+                stage_progress("train-estimator → rl", 1)
+                est_row, rl_row = chain.get()
+            finally:
+                torch.set_num_threads(threads)
+                relay.close()
+            pool.close()
+            pool.join()
     else:
-        for i, name in enumerate(("non_adaptive", "rl")):
-            stage_progress(f"train-policy {name}", 4 + i)
-            [(_, row)] = run_jobs(policy_job, [jobs[name]], on_progress=report)
-            summary.stages.append(row)
-    stage_progress("train-policy adaptive", 6)  # last, on every core: it is `@latest`
-    [(_, row)] = run_jobs(policy_job, [jobs["adaptive"]], on_progress=report)
-    summary.stages.append(row)
-    stage_progress("done", 7)
+        stage_progress("optimize-demos → train-policy non_adaptive", 0)
+        demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demo_settings, on_step)
+        non_adaptive = policy_job(
+            "non_adaptive",
+            **job,
+            estimator_ref=None,
+            data_ref=data_refs["non_adaptive"],
+            progress=_Calls(on_step),
+        )
+        stage_progress("train-estimator → rl", 1)
+        est_row, rl_row = estimator_chain(**estimator_job, progress=_Calls(on_step))
+    stage_progress("train-policy adaptive", 2)  # last, on every core: it is `@latest`
+    adaptive = policy_job(
+        "adaptive", **job, estimator_ref=None, data_ref=data_refs["adaptive"], progress=_Calls(on_step)
+    )
+    stage_progress("done", 3)
+    summary.stages = [*demo_rows, est_row, non_adaptive, rl_row, adaptive]
     summary.seconds = time.perf_counter() - t_all
     return summary

@@ -68,7 +68,9 @@ def run(
     cores = CoreSet(cores_ds)
     image = image_of(data_ds.attrs)
     kind = data_ds.attrs["kind"]
-    net_config = PolicyNetConfig(resolution=image.resolution)
+    net_config = PolicyNetConfig(
+        resolution=image.resolution, base_width=settings.base_width, max_width=settings.max_width
+    )
     params = {
         "training": asdict(settings.train),
         "val_fraction": settings.val_fraction,

@@ -97,16 +97,17 @@ def test_train_commits_every_model_and_a_second_call_does_no_work(trained: tuple
     assert {k: store.versions(k) for k in before} == before
 
 
-def test_train_with_two_workers_trains_two_policies_side_by_side(
+def test_train_with_two_workers_runs_the_estimator_chain_beside_the_demos(
     trained: tuple[Store, dict], tmp_path: Path
 ) -> None:
-    """--workers 2: the non-adaptive and RL policies train in two processes at once. The RL and
-    adaptive weights are those of the one-after-another run (RL is on one thread both ways), and
-    the adaptive policy is still `policy@latest`."""
+    """--workers 2: the estimator → RL chain runs in its own process while the demos optimize.
+    The demos, RL and adaptive results are those of the one-after-another run (RL is on one
+    thread both ways), and the adaptive policy is still `policy@latest`."""
     source, first = trained
     root = tmp_path / "data"
     subprocess.run(["cp", "-r", str(source.root), str(root)], check=True)
-    shutil.rmtree(root / "policy")
+    for kind in ("demos", "policy-data", "policy"):
+        shutil.rmtree(root / kind)
     result = subprocess.run(
         _roboninja(
             "train",
@@ -128,25 +129,26 @@ def test_train_with_two_workers_trains_two_policies_side_by_side(
     rows = {row["stage"]: row for row in json.loads(result.stdout)["stages"]}
     before = {row["stage"]: row for row in first["stages"]}
     store = Store(root)
-    for stage in ("train-policy non_adaptive", "train-policy rl", "train-policy adaptive"):
+    assert rows["train-estimator"]["reused"]
+    for stage in ("optimize-demos", "train-policy non_adaptive", "train-policy rl", "train-policy adaptive"):
         assert not rows[stage]["reused"]
         a, b = store.open(rows[stage]["ref"]), source.open(before[stage]["ref"])
         assert a.attrs["params"] == b.attrs["params"], stage
-        if stage != "train-policy non_adaptive":  # trained on the fixture's thread count there
+        if stage == "optimize-demos":
+            assert a.content_hash == b.content_hash
+        elif stage != "train-policy non_adaptive":  # trained on the fixture's thread count there
             for name in a.attrs["tensors"]:
                 assert np.array_equal(a.group[f"weights/{name}"][...], b.group[f"weights/{name}"][...]), (
                     stage,
                     name,
                 )
     assert store.open("policy@latest").attrs["kind"] == "adaptive"
-    # side by side: RL started (its commit time less its run time) before the non-adaptive
-    # policy was committed; one after the other it starts after (commit times are whole seconds)
-    ends = {
-        k: datetime.fromisoformat(store.open(rows[f"train-policy {k}"]["ref"]).attrs["created"])
-        for k in ("non_adaptive", "rl")
-    }
-    rl_start = ends["rl"].timestamp() - rows["train-policy rl"]["seconds"]
-    assert rl_start < ends["non_adaptive"].timestamp() - 1.5
+    # side by side: RL started (its commit time less its run time) before the demos were
+    # committed; one after the other it starts after (commit times are whole seconds)
+    rl = store.open(rows["train-policy rl"]["ref"])
+    rl_start = datetime.fromisoformat(rl.attrs["created"]).timestamp() - rows["train-policy rl"]["seconds"]
+    demos_end = datetime.fromisoformat(store.open(rows["optimize-demos"]["ref"]).attrs["created"]).timestamp()
+    assert rl_start < demos_end - 1.5
 
 
 def test_models_load_and_export_to_identical_outputs(

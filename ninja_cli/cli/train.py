@@ -30,8 +30,9 @@ def train(
     workers: Annotated[
         int,
         typer.Option(
-            help="Parallel optimize-demos workers (processes or Ray tasks). With 2 or more, the"
-            " non-adaptive and RL policies also train side by side, one core each."
+            help="Cores to use. With 2 or more on the CPU, the estimator and then the RL baseline"
+            " train on one core while optimize-demos runs on the others (Ray tasks with --executor"
+            " ray) and the non-adaptive policy follows the demos there."
         ),
     ] = 1,
     executor: Annotated[
@@ -52,8 +53,9 @@ def train(
 ) -> None:
     """Run every stage from cores to deployable models, skipping stages already done.
 
-    optimize-demos → augment-tolerance (non-adaptive + adaptive) → train-estimator → train-policy
-    (non-adaptive, the RL baseline, adaptive). A second identical call does no work.
+    optimize-demos → augment-tolerance (non-adaptive + adaptive) → train-policy (non-adaptive), and
+    train-estimator → train-policy (the RL baseline); the adaptive policy last. A second identical
+    call does no work.
 
     Example: roboninja gen-cores --preset quick && roboninja train --preset quick --workers 2
     """

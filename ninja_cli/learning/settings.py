@@ -35,10 +35,16 @@ class EstimatorSettings:
 class PolicySettings:
     train: TrainConfig
     val_fraction: float = 0.1  # share of demos held out for the validation loss
+    base_width: int = 16  # the encoder's channels: base, doubling per down block up to max_width
+    max_width: int = 256  # (16 and 256: the original's network)
 
     def __post_init__(self) -> None:
         if not 0 <= self.val_fraction < 0.5:
             raise ValueError(f"validation fraction must be in [0, 0.5), got {self.val_fraction}")
+        if not 1 <= self.base_width <= self.max_width <= 1024:
+            raise ValueError(
+                f"policy widths must be 1 ≤ base ≤ max ≤ 1024, got {self.base_width}, {self.max_width}"
+            )
 
 
 @dataclass(frozen=True)
