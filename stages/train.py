@@ -78,12 +78,8 @@ def policy_job(
     device: str,
     tensorboard: Path | None,
     progress,
-    threads: int | None = None,
 ) -> StageRow:
-    """Train (or reuse) one policy and return its row; `threads` bounds this process's torch
-    threads (RL always runs on one, `train_rl.CPU_THREADS`)."""
-    if threads is not None:
-        torch.set_num_threads(threads)
+    """Train (or reuse) one policy and return its row (RL on one torch thread, `train_rl.CPU_THREADS`)."""
     store = _store(root)
 
     def on_step(*message) -> None:
