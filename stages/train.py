@@ -256,6 +256,10 @@ def run(
         if on_step:
             on_step("roboninja train", done, 3, name)
 
+    def supervised(kind: str, data_refs: dict[str, str]) -> StageRow:
+        """The adaptive or non-adaptive policy, in this process."""
+        return policy_job(kind, **job, estimator_ref=None, data_ref=data_refs[kind], progress=_Calls(on_step))
+
     if demo_settings.workers >= 2 and device.type == "cpu":
         # the estimator → RL chain on one core, in its own process; the demos on the others
         stage_progress("optimize-demos ‖ train-estimator → rl", 0)
@@ -269,14 +273,10 @@ def run(
             )
             try:
                 demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demos_here, on_step)
+                if chain.ready() and not chain.successful():
+                    chain.get()  # the other chain failed: its error now, not after another policy
                 torch.set_num_threads(POLICY_THREADS)
-                non_adaptive = policy_job(
-                    "non_adaptive",
-                    **job,
-                    estimator_ref=None,
-                    data_ref=data_refs["non_adaptive"],
-                    progress=_Calls(on_step),
-                )
+                non_adaptive = supervised("non_adaptive", data_refs)
                 stage_progress("train-estimator → rl", 1)
                 est_row, rl_row = chain.get()
             finally:
@@ -287,19 +287,11 @@ def run(
     else:
         stage_progress("optimize-demos → train-policy non_adaptive", 0)
         demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demo_settings, on_step)
-        non_adaptive = policy_job(
-            "non_adaptive",
-            **job,
-            estimator_ref=None,
-            data_ref=data_refs["non_adaptive"],
-            progress=_Calls(on_step),
-        )
+        non_adaptive = supervised("non_adaptive", data_refs)
         stage_progress("train-estimator → rl", 1)
         est_row, rl_row = estimator_chain(**estimator_job, progress=_Calls(on_step))
     stage_progress("train-policy adaptive", 2)  # last, on every core: it is `@latest`
-    adaptive = policy_job(
-        "adaptive", **job, estimator_ref=None, data_ref=data_refs["adaptive"], progress=_Calls(on_step)
-    )
+    adaptive = supervised("adaptive", data_refs)
     stage_progress("done", 3)
     summary.stages = [*demo_rows, est_row, non_adaptive, rl_row, adaptive]
     summary.seconds = time.perf_counter() - t_all
