@@ -4,27 +4,29 @@ The browser tests drive Debian's `chromium` through Playwright (Playwright's own
 download is not reachable here). Without chromium they are skipped, unless
 ROBONINJA_REQUIRE_BROWSER is set (as .ci/run does), where a missing browser fails.
 
-Legibility is measured on matplotlib's own figures: every text drawn, at the pixel size the
-report shows it (its font size at the figure's dpi, scaled by the width the page displays the
-image at over its width in pixels), and every text's box against the others and the other
-panels' frames.
+Legibility is measured on each figure as drawn: matplotlib's own (every text it draws, its
+font size at the figure's dpi) and the episode figures' SVG (every <text>, its size in px, its
+box estimated from its length and checked against chromium's layout in the browser tests). Each
+text is taken at the pixel size the report shows it (scaled by the width the page displays the
+image at over its width in pixels), and its box against the others and the other panels' frames.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
+import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from itertools import combinations
+from itertools import combinations, count
 from pathlib import Path
+from typing import NamedTuple
 
-import matplotlib.image
 import numpy as np
 import pytest
 import shapely
-from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.text import Text
@@ -40,8 +42,12 @@ from ninja_cli.report import html_report
 from ninja_cli.report.ablation_plot import plot_ablation
 from ninja_cli.report.episode_plots import (
     COLUMN_PX,
-    PANEL_DPI,
-    PANEL_INCHES,
+    CONTACT,
+    EARLIER_PATH,
+    ESTIMATE,
+    FORWARD_PATH,
+    PANEL_PX,
+    RETRACT_PATH,
     Evaluation,
     iterations,
     panel_grid,
@@ -58,6 +64,10 @@ RETRACT_MOVES = 3
 MIN_TEXT_PX = 10  # issue #19: every figure's text at 100% zoom in a 1400 px window
 WINDOW = {"width": 1400, "height": 900}
 HITS = {"non_adaptive": 3, "greedy": 1, "nn": 7, "rl": 12}  # collisions, and so iterations, per episode
+SVG = "{http://www.w3.org/2000/svg}"
+EM_PER_CHARACTER = 0.6  # an SVG text's estimated width per character, in em: DejaVu Sans averages
+# ~0.5 on these labels; the browser test checks chromium's layout stays inside the estimate
+ASCENT, DESCENT = 0.95, 0.25  # em above and below the baseline (DejaVu Sans: 0.93, 0.24)
 
 
 @dataclass
@@ -219,25 +229,32 @@ def write_evaluation(store: Store, cores: CoreSet, methods: list[str] = METHODS)
     return w.dataset
 
 
+class Label(NamedTuple):
+    """A text as drawn: its size in px at the figure's own pixels, its box, the panel it belongs to."""
+
+    text: str
+    px: float
+    box: Bbox
+    owner: object  # an Axes or a panel's number; None: the figure's own
+
+
 @dataclass(frozen=True)
 class Drawn:
-    """A saved figure, drawn again at the dpi it was saved with: the texts that drew, and their boxes."""
+    """A saved figure at its own pixels: the texts drawn, and the frames of its panels."""
 
-    figure: Figure
-    dpi: float  # as saved (closing the figure resets its own)
     width: int  # px, as saved
     height: int
-    texts: list[tuple[Text, Bbox, Axes | None]]  # a text, its box, the panel it belongs to
-    frames: list[tuple[Axes, Bbox]]  # the panels that show a frame
+    texts: list[Label]
+    frames: list[tuple[object, Bbox]]  # a panel (its owner key) and its frame
 
     @property
     def smallest_text_px(self) -> float:
-        return min(t.get_fontsize() for t, _, _ in self.texts) * self.dpi / 72
+        return min(label.px for label in self.texts)
 
 
 @contextmanager
 def saved_figures() -> Iterator[dict[str, Drawn]]:
-    """Every figure saved inside the block, by file name, as `Drawn`."""
+    """Every figure matplotlib saves inside the block, by file name, as `Drawn`."""
     found: dict[str, Drawn] = {}
     save = Figure.savefig
 
@@ -269,9 +286,69 @@ def drawn(fig: Figure, dpi: float) -> Drawn:
     renderer = fig.canvas.get_renderer()
     width, height = fig.canvas.get_width_height()
     owner = {id(t): ax for ax in fig.axes for t in ax.findobj(Text)}  # a tick label's .axes is None
-    boxes = [(t, t.get_window_extent(renderer), owner.get(id(t))) for t in texts]
-    frames = [(ax, ax.get_window_extent(renderer)) for ax in fig.axes if ax.axison]
-    return Drawn(fig, dpi, width, height, boxes, frames)
+    labels = [
+        Label(t.get_text(), t.get_fontsize() * dpi / 72, t.get_window_extent(renderer), owner.get(id(t)))
+        for t in texts
+    ]
+    frames: list[tuple[object, Bbox]] = [(ax, ax.get_window_extent(renderer)) for ax in fig.axes if ax.axison]
+    return Drawn(width, height, labels, frames)
+
+
+def _translate(element: ET.Element, at: tuple[float, float]) -> tuple[float, float]:
+    """`at` moved by the element's transform: a translation, the only one the reader follows."""
+    transform = element.get("transform")
+    if transform is None:
+        return at
+    found = re.fullmatch(r"translate\(\s*([-\d.]+)[\s,]+([-\d.]+)\s*\)", transform)
+    assert found, f"cannot read transform {transform!r}"
+    return at[0] + float(found[1]), at[1] + float(found[2])
+
+
+def _svg_label(text: ET.Element, x: float, y: float, owner: int | None) -> Label:
+    """A <text> placed at (x, y) by its parents: its size, and its box from its length."""
+    assert not len(text), "a <text> with children (tspans) is not measured"
+    size = re.fullmatch(r"(\d+(?:\.\d+)?)px", text.get("font-size", ""))
+    assert size, f"{text.text!r} has no font-size in px"
+    px, content = float(size[1]), text.text or ""
+    wide = len(content) * px * EM_PER_CHARACTER
+    anchor = {"start": 0.0, "middle": 0.5, "end": 1.0}[text.get("text-anchor", "start")]
+    left, baseline = x + float(text.get("x", 0)) - anchor * wide, y + float(text.get("y", 0))
+    return Label(
+        content,
+        px,
+        Bbox.from_extents(left, baseline - ASCENT * px, left + wide, baseline + DESCENT * px),
+        owner,
+    )
+
+
+def read_svg(path: Path) -> Drawn:
+    """An SVG figure as `Drawn`: each <text>'s box estimated from its font size (px, on the
+    element), anchor and length; each panel (a <g class="panel">) owns the texts and the
+    frame (a <rect class="frame">) inside it."""
+    root = ET.parse(path).getroot()
+    assert root.tag == f"{SVG}svg", root.tag
+    width, height = int(root.get("width", "")), int(root.get("height", ""))
+    assert root.get("viewBox") == f"0 0 {width} {height}", "user units must be the image's pixels"
+    texts: list[Label] = []
+    frames: list[tuple[object, Bbox]] = []
+    panels = count()
+
+    def walk(element: ET.Element, at: tuple[float, float], owner: int | None) -> None:
+        x, y = at = _translate(element, at)
+        if element.tag == f"{SVG}g" and element.get("class") == "panel":
+            owner = next(panels)
+        if element.tag == f"{SVG}text":
+            texts.append(_svg_label(element, x, y, owner))
+        if element.tag == f"{SVG}rect" and element.get("class") == "frame":
+            x0, y0 = x + float(element.get("x", 0)), y + float(element.get("y", 0))
+            size = float(element.get("width", "")), float(element.get("height", ""))
+            frames.append((owner, Bbox.from_bounds(x0, y0, *size)))
+        for child in element:
+            if child.tag != f"{SVG}defs":
+                walk(child, at, owner)
+
+    walk(root, (0.0, 0.0), None)
+    return Drawn(width, height, texts, frames)
 
 
 def legibility_problems(figure: Drawn, shown_px: float) -> list[str]:
@@ -279,22 +356,21 @@ def legibility_problems(figure: Drawn, shown_px: float) -> list[str]:
     cut off at the figure's edge, text over another panel's frame, texts over each other."""
     scale = shown_px / figure.width
     problems = []
-    boxes = [(text, box.padded(-1), ax) for text, box, ax in figure.texts]  # touching is not overlapping
-    for text, box, owner in boxes:
-        name = repr(text.get_text())
-        px = text.get_fontsize() * figure.dpi / 72 * scale
+    boxes = [(label, label.box.padded(-1)) for label in figure.texts]  # touching is not overlapping
+    for label, box in boxes:
+        name, px = repr(label.text), label.px * scale
         if px < MIN_TEXT_PX:
             problems.append(f"{name} is {px:.1f} px")
         if box.x0 < 0 or box.y0 < 0 or box.x1 > figure.width or box.y1 > figure.height:
             problems.append(f"{name} runs off the figure")
         problems += [
             f"{name} lies on another panel"
-            for ax, frame in figure.frames
-            if ax is not owner and box.overlaps(frame)
+            for owner, frame in figure.frames
+            if owner != label.owner and box.overlaps(frame)
         ]
-    for (a, box_a, _), (b, box_b, _) in combinations(boxes, 2):
+    for (a, box_a), (b, box_b) in combinations(boxes, 2):
         if box_a.overlaps(box_b):
-            problems.append(f"{a.get_text()!r} overlaps {b.get_text()!r}")
+            problems.append(f"{a.text!r} overlaps {b.text!r}")
     return problems
 
 
@@ -304,7 +380,7 @@ class Report:
     cores: CoreSet
     index: Path
     steps: list[tuple[int, int]]
-    figures: dict[str, Drawn]  # by file name: the summary, the episodes' and the ablation figure
+    figures: dict[str, Drawn]  # by file name: the summary, the ablation figure and the episodes' SVG
 
 
 def draw_ablation(path: Path) -> Path:
@@ -337,6 +413,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Report:
         draw_ablation(extra)
         figures["ablation_tolerance.png"] = figures.pop(extra.name)  # the name the report copies it to
         index = write_report(ds, found, root / "report", [extra], on_step=lambda d, t: steps.append((d, t)))
+    figures.update({path.name: read_svg(path) for path in (index.parent / "episodes").glob("*.svg")})
     return Report(ds, found, index, steps, figures)
 
 
@@ -382,13 +459,36 @@ def test_table_one_puts_splits_side_by_side_escapes_names_and_marks_the_best() -
 
 
 def test_episode_figure_has_one_panel_per_iteration(report: Report, tmp_path: Path) -> None:
-    """The adaptive episode collides twice: three panels of 240 px side by side."""
+    """The adaptive episode collides twice and retracts after each: three panels of 240 px side
+    by side, each on the true core and its estimate, with the earlier iterations' forward paths,
+    its own forward path, a retraction where one follows, and the contacts so far."""
     ev = Evaluation(report.dataset)
     episode = ev.episode(0)
     assert len(iterations(episode.move, episode.collision)) == 3
-    height, width, _ = matplotlib.image.imread(plot_episode(ev, 0, report.cores, tmp_path / "e.png")).shape
-    assert width == round(3 * PANEL_INCHES * PANEL_DPI)
-    assert height > PANEL_INCHES * PANEL_DPI
+    path = plot_episode(ev, 0, report.cores, tmp_path / "e.svg")
+    figure = read_svg(path)
+    assert figure.width == 3 * PANEL_PX
+    assert figure.height > PANEL_PX
+    assert len(figure.frames) == 3
+    panels = ET.parse(path).getroot().findall(f".//{SVG}g[@class='panel']")
+    for k, panel in enumerate(panels):
+        shown = [e for e in panel.iter() if e.get("class") != "frame"]
+        fills, strokes = [e.get("fill") for e in shown], [e.get("stroke") for e in shown]
+        assert [e.tag for e in shown].count(f"{SVG}use") == 1, "the true core"
+        assert fills.count(ESTIMATE) == 1
+        assert strokes.count(EARLIER_PATH) == k
+        assert strokes.count(FORWARD_PATH) == 1
+        assert strokes.count(RETRACT_PATH) == (k < 2)
+        (crosses,) = [e.get("d", "") for e in shown if e.get("stroke") == CONTACT]
+        assert crosses.count("M") == min(k + 1, 2)
+
+
+def test_episode_figure_escapes_its_text(report: Report, tmp_path: Path) -> None:
+    """A method's name goes into the SVG as text: markup in it is escaped, and shown as written."""
+    store = Store(report.dataset.path.parent.parent)
+    ev = Evaluation(write_evaluation(store, report.cores, ["<b>ninja</b> & co", "non_adaptive"]))
+    figure = read_svg(plot_episode(ev, 0, report.cores, tmp_path / "e.svg"))
+    assert figure.texts[0].text.startswith("<b>ninja</b> & co · core ")
 
 
 EPISODE_OF = {1: 8, 3: 0, 7: 12, 12: 16}  # iterations → an episode of five_methods with as many
@@ -400,16 +500,15 @@ FIGURES = [
 ]
 
 
-def draw(figure: str, report: Report, five_methods: Evaluation, folder: Path) -> None:
+def draw(figure: str, report: Report, five_methods: Evaluation, folder: Path) -> Path:
     """Draw one of FIGURES into `folder`, as the report draws it."""
     if figure == "summary":
-        plot_summary(Evaluation(report.dataset), folder / "s.png")
-    elif figure == "summary of five methods":
-        plot_summary(five_methods, folder / "s.png")
-    elif figure == "ablation":
-        draw_ablation(folder / "a.png")
-    else:
-        plot_episode(five_methods, EPISODE_OF[int(figure.split()[2])], report.cores, folder / "e.png")
+        return plot_summary(Evaluation(report.dataset), folder / "s.png")
+    if figure == "summary of five methods":
+        return plot_summary(five_methods, folder / "s.png")
+    if figure == "ablation":
+        return draw_ablation(folder / "a.png")
+    return plot_episode(five_methods, EPISODE_OF[int(figure.split()[2])], report.cores, folder / "e.svg")
 
 
 @pytest.mark.parametrize("figure", FIGURES)
@@ -421,10 +520,13 @@ def test_report_figures_fit_the_page_and_read_at_100_percent(
     other panels' frames (on main before issue #19 the summary of five methods was 1540 px wide
     with 6 pt labels, 7 px on the page, and the episode legend 9.7 px)."""
     with saved_figures() as saved:
-        draw(figure, report, five_methods, tmp_path)
-    (drawn_figure,) = saved.values()
+        path = draw(figure, report, five_methods, tmp_path)
     if figure.startswith("episode"):
-        assert sum(ax.axison for ax in drawn_figure.figure.axes) == int(figure.split()[2])
+        assert not saved, "an episode figure is SVG written by hand, not by matplotlib"
+        drawn_figure = read_svg(path)
+        assert len(drawn_figure.frames) == int(figure.split()[2])
+    else:
+        (drawn_figure,) = saved.values()
     assert drawn_figure.width <= COLUMN_PX
     assert legibility_problems(drawn_figure, drawn_figure.width) == []
 
@@ -447,6 +549,43 @@ def test_the_legibility_check_sees_small_clipped_and_overlapping_text() -> None:
     assert not any(p.startswith("'tiny' is") for p in legibility_problems(drawn(fig, 100), 800))  # shown 2×
 
 
+FAULTY_SVG = """<svg xmlns="http://www.w3.org/2000/svg" width="400" height="300" viewBox="0 0 400 300">
+<g class="panel" transform="translate(10,40)">
+<text x="90" y="-8" font-size="11px" text-anchor="middle">a title far too long to fit in a figure 400 px wide</text>
+<rect class="frame" width="180" height="100"/></g>
+<g class="panel" transform="translate(210, 40)">
+<text x="-30" y="50" font-size="11px">on the left</text>
+<text x="50" y="30" font-size="8px">tiny</text>
+<text x="50" y="80" font-size="11px">here</text><text x="60" y="80" font-size="11px">there</text>
+<rect class="frame" width="180" height="100"/></g>
+</svg>"""
+
+
+def test_the_svg_reader_sees_small_clipped_and_overlapping_text(tmp_path: Path) -> None:
+    """The same check on the SVG reader's estimates: an 8 px label, a title running off the
+    edge, a label on the neighbouring panel's frame, two labels on each other; and a figure it
+    cannot measure is refused, not passed."""
+    path = tmp_path / "faulty.svg"
+    path.write_text(FAULTY_SVG)
+    figure = read_svg(path)
+    assert len(figure.frames) == 2 and figure.smallest_text_px == 8
+    problems = legibility_problems(figure, 400)
+    assert "'tiny' is 8.0 px" in problems
+    assert "'a title far too long to fit in a figure 400 px wide' runs off the figure" in problems
+    assert "'on the left' lies on another panel" in problems
+    assert "'here' overlaps 'there'" in problems
+    assert len(problems) == 4
+    assert legibility_problems(figure, 800) == [p for p in problems if not p.startswith("'tiny' is")]
+    unreadable = {
+        'font-size="8px"': ('font-size="8"', "'tiny' has no font-size in px"),
+        "translate(210, 40)": ("scale(2)", "cannot read transform 'scale(2)'"),
+    }
+    for readable, (fault, message) in unreadable.items():
+        path.write_text(FAULTY_SVG.replace(readable, fault))
+        with pytest.raises(AssertionError, match=re.escape(message)):
+            read_svg(path)
+
+
 def test_report_counts_its_progress(report: Report) -> None:
     """on_step sees every figure, ending at total."""
     total = len(Evaluation(report.dataset)) + 1
@@ -461,7 +600,7 @@ def test_figures_drawn_by_workers_are_the_ones_drawn_here(
     monkeypatch.setattr(html_report, "PAGES_PER_JOB", 1)
     steps: list[tuple[int, int]] = []
     write_report(report.dataset, report.cores, tmp_path, on_step=lambda d, t: steps.append((d, t)), workers=2)
-    here = sorted((report.index.parent / "episodes").glob("*.png"))
+    here = sorted((report.index.parent / "episodes").glob("*.svg"))
     assert len(here) == len(Evaluation(report.dataset)) > 1
     for figure in here:
         assert (tmp_path / "episodes" / figure.name).read_bytes() == figure.read_bytes(), figure.name
@@ -552,8 +691,8 @@ def test_report_figures_read_at_100_percent_in_a_1400_px_window(
     report: Report, browser, tmp_path: Path
 ) -> None:
     """In a 1400 px window every image of every page shows its smallest text at ≥ 10 px: the
-    figure's smallest font (measured in matplotlib) × the width chromium shows it at over its
-    own. The content column is the COLUMN_PX the figures are sized for."""
+    figure's smallest font (measured in matplotlib, or read from the SVG) × the width chromium
+    shows it at over its own. The content column is the COLUMN_PX the figures are sized for."""
     page = browser.new_page(viewport=WINDOW)
     pages = [report.index, *sorted((report.index.parent / "episodes").glob("*.html"))]
     seen = set()
@@ -574,4 +713,27 @@ def test_report_figures_read_at_100_percent_in_a_1400_px_window(
         if path in pages[:2]:  # the index and an episode's page, to look at
             _keep_screenshot(page, tmp_path, f"report-{path.stem}-1400.png")
     assert seen == set(report.figures)
+    page.close()
+
+
+def test_episode_figures_lay_out_their_text_inside_the_estimated_boxes(report: Report, browser) -> None:
+    """read_svg estimates each text's box from its length, and the legibility check trusts the
+    estimate: chromium, with the fonts it finds, lays out every text of every episode figure
+    inside its estimated box (half a pixel of rounding allowed)."""
+    page = browser.new_page(viewport=WINDOW)
+    figures = sorted((report.index.parent / "episodes").glob("*.svg"))
+    assert figures
+    for path in figures:
+        page.goto(path.as_uri())
+        laid_out = page.eval_on_selector_all(
+            "text",
+            "ts => ts.map(t => { const r = t.getBoundingClientRect();"
+            " return [t.textContent, r.left, r.top, r.right, r.bottom]; })",
+        )
+        estimated = report.figures[path.name].texts
+        assert [text for text, *_ in laid_out] == [label.text for label in estimated], path.name
+        for (text, left, top, right, bottom), label in zip(laid_out, estimated, strict=True):
+            box = label.box.padded(0.5)
+            inside = box.x0 <= left and right <= box.x1 and box.y0 <= top and bottom <= box.y1
+            assert inside, f"{path.name}: {text!r} is laid out at {(left, top, right, bottom)}, outside {box}"
     page.close()

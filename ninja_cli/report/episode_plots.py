@@ -1,5 +1,6 @@
 """Pictures of evaluation episodes: the paper's Fig. 6/7 (one panel per iteration of the
-collide → retract → re-plan loop) and a bar-chart summary of Table I.
+collide → retract → re-plan loop, as SVG written here) and a bar-chart summary of Table I
+(matplotlib).
 
 An *iteration* is the run of moves from the start, or from the end of a retraction, up to and
 including the next collision, plus the retraction moves that follow it; the last one runs to
@@ -9,8 +10,10 @@ one made before its first move.
 
 from __future__ import annotations
 
+import functools
+import html
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,9 +23,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.colors import ListedColormap
-from matplotlib.lines import Line2D
-from matplotlib.patches import Patch, Polygon, Rectangle
 
 from ninja_cli import kinematics
 from ninja_cli.config import ImageConfig, SceneConfig
@@ -32,13 +32,30 @@ from ninja_cli.store.store import Dataset
 
 MEAT, MEAT_EDGE, TRUE_CORE, ESTIMATE = "#f7e0cc", "#b07850", "#9a9a9a", "#8b4513"
 FORWARD_PATH, EARLIER_PATH, RETRACT_PATH, CONTACT = "#2b6cb0", "#9dbbe0", "#d62728", "black"
-BLADE = "0.3"  # the blade where the iteration's forward path ends
+BLADE = "#4d4d4d"  # the blade where the iteration's forward path ends
 COLUMN_PX = 1200  # the report pages' content width (html_report's CSS): a figure no wider is
 # shown at its own pixels, so its text at the size drawn here, ≥ 10 px
-PANEL_DPI, MAX_COLUMNS = 100, 5
-PANEL_INCHES = COLUMN_PX / PANEL_DPI / MAX_COLUMNS  # 240 px: a full row fills the column
-TITLE_PT, LEGEND_PT, SUPTITLE_PT = 8.0, 8.0, 9.5  # 11, 11 and 13 px at PANEL_DPI
+MAX_COLUMNS = 5
+PANEL_PX, GAP_PX = COLUMN_PX // MAX_COLUMNS, 12  # a full row fills the column; between frames
+TITLE_PX, LEGEND_PX, SUPTITLE_PX = 11, 11, 13
+FONT = "DejaVu Sans, Verdana, sans-serif"
+TEXT_EM = 0.6  # an estimated character's width, in em (see _text_width)
+TITLE_PAD_PX, TITLE_BAND_PX = 8, 28  # a panel title's baseline above its frame; the band above a row
+SUPTITLE_TOP_PX, SUPTITLE_BAND_PX = 19, 48  # the first line's baseline; the band for both lines
+LEGEND_ROW_PX, LEGEND_BOTTOM_PX = 19, 8  # between the legend's baselines; the last one above the bottom
+CROSS_PX = 8.3  # a contact marker's size
+# strokes as matplotlib drew them at 100 dpi (1 pt = 1.39 px)
+MEAT_STYLE = f'fill="{MEAT}" stroke="{MEAT_EDGE}" stroke-width="1.4"'
+ESTIMATE_STYLE = f'fill="{ESTIMATE}" fill-opacity="0.45"'
+_PATH = 'fill="none" stroke-linejoin="round" stroke-width'
+EARLIER_STYLE = f'{_PATH}="1.7" stroke="{EARLIER_PATH}"'
+FORWARD_STYLE = f'{_PATH}="2.2" stroke="{FORWARD_PATH}"'
+RETRACT_STYLE = f'{_PATH}="2.2" stroke="{RETRACT_PATH}"'
+BLADE_STYLE = f'{_PATH}="1.7" stroke="{BLADE}" stroke-opacity="0.8"'
+CONTACT_STYLE = f'fill="none" stroke-width="2.1" stroke="{CONTACT}"'
+FRAME_STYLE = 'fill="none" stroke="black" stroke-width="1.1"'
 SUMMARY_DPI = 100
+MOVE_ARRAYS = ("pose", "move", "collision", "contact", "energy", "tolerance")  # data/, one row a move
 FORWARD, RETRACT = 0, 1  # data/move's codes, as closed_loop's (importing it would pull in torch)
 
 
@@ -89,7 +106,7 @@ class Iteration:
 
 
 class Evaluation:
-    """Read access to a committed `evaluation` dataset; per-move arrays are read per episode."""
+    """Read access to a committed `evaluation` dataset; the estimated masks are read per episode."""
 
     def __init__(self, ds: Dataset) -> None:
         g, attrs = ds.group, ds.attrs
@@ -116,6 +133,16 @@ class Evaluation:
     def __len__(self) -> int:
         return len(self.ends)
 
+    @functools.cached_property
+    def _moves(self) -> dict[str, np.ndarray]:
+        """The per-move arrays, read whole on first use, read-only: 58 bytes a move (3 MB for a
+        50 + 50 geometric table), where reading each episode's slices took longer than drawing
+        its figure."""
+        arrays = {name: self._group[f"data/{name}"][:] for name in MOVE_ARRAYS}
+        for array in arrays.values():
+            array.setflags(write=False)
+        return arrays
+
     def method(self, e: int) -> str:
         return self.methods[int(self._method[e])]
 
@@ -131,7 +158,7 @@ class Evaluation:
     def episode(self, e: int) -> EpisodeRecord:
         if not 0 <= e < len(self):
             raise IndexError(f"{self.dataset.ref} has {len(self)} episodes, no index {e}")
-        g = self._group
+        g, moves = self._group, self._moves
         rows = slice(int(self.ends[e - 1]) if e else 0, int(self.ends[e]))
         mine = np.flatnonzero(self._estimate_episode == e)
         order = mine[np.argsort(self._estimate_move[mine], kind="stable")]
@@ -142,12 +169,12 @@ class Evaluation:
             outcome=self.outcome(e),
             core_index=int(self.core_index[e]),
             start=kinematics.start_pose(self.scene),
-            poses=g["data/pose"][rows],
-            move=g["data/move"][rows],
-            collision=g["data/collision"][rows],
-            contact=g["data/contact"][rows],
-            energy=g["data/energy"][rows],
-            tolerance=g["data/tolerance"][rows],
+            poses=moves["pose"][rows],
+            move=moves["move"][rows],
+            collision=moves["collision"][rows],
+            contact=moves["contact"][rows],
+            energy=moves["energy"][rows],
+            tolerance=moves["tolerance"][rows],
             stop=int(self._stop[e]),
             metrics=self.metrics(e),
             masks=g["estimate/mask"].oindex[order] if len(order) else np.zeros((0, 1, 1), bool),
@@ -187,59 +214,146 @@ def _view(scene: SceneConfig) -> tuple[tuple[float, float], tuple[float, float]]
     return x_view, (0.0, scene.knife_start[1] + scene.blade_height)
 
 
-def _draw_iteration(
-    ax: plt.Axes, episode: EpisodeRecord, its: list[Iteration], i: int, ev: Evaluation, cores: CoreSet
-) -> None:
-    scene, image, it = ev.scene, ev.image, its[i]
-    (x0, y0), (x1, y1) = scene.meat_lower, scene.meat_upper
-    # add_artist, not add_patch: the limits are set below, and updating them from a core's
-    # hundreds of vertices was a sixth of a page's drawing time
-    ax.add_artist(Rectangle((x0, y0), x1 - x0, y1 - y0, fc=MEAT, ec=MEAT_EDGE, lw=1.0, zorder=0))
-    ax.add_artist(Polygon(cores.contour(episode.core_index), closed=True, color=TRUE_CORE, lw=0, zorder=1))
+def _text_width(text: str, px: float) -> float:
+    """A text's width estimated from its length: DejaVu Sans (the font asked for) averages ~0.5 em
+    a character in these labels; TEXT_EM allows for a wider fallback font."""
+    return len(text) * px * TEXT_EM
+
+
+def _points(xy: np.ndarray) -> str:
+    return " ".join(f"{x:.1f},{y:.1f}" for x, y in xy.tolist())
+
+
+class _Frame:
+    """Scene metres to a panel frame's pixels (origin top left, y down), with equal aspect, so
+    the scene's view fills the frame exactly."""
+
+    def __init__(self, scene: SceneConfig) -> None:
+        (self.left, right), (low, self.high) = _view(scene)
+        self.width = PANEL_PX - GAP_PX
+        self.scale = self.width / (right - self.left)
+        self.height = (self.high - low) * self.scale
+
+    def px(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, float)
+        return np.column_stack([(xy[:, 0] - self.left) * self.scale, (self.high - xy[:, 1]) * self.scale])
+
+    def polyline(self, xy: np.ndarray, style: str) -> str:
+        return f'<polyline points="{_points(self.px(xy))}" {style}/>'
+
+    def mask(self, mask: np.ndarray, image: ImageConfig) -> str:
+        """A boolean image (row 0 at the top) as one path of rectangles: each row's runs of True,
+        merged down the rows while a run keeps its columns."""
+        edges = np.diff(np.pad(mask, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+        rows, starts = np.nonzero(edges == 1)
+        ends = np.nonzero(edges == -1)[1]
+        order = np.lexsort((rows, ends, starts))
+        rows, starts, ends = rows[order], starts[order], ends[order]
+        new = np.ones(len(rows), bool)
+        new[1:] = (starts[1:] != starts[:-1]) | (ends[1:] != ends[:-1]) | (rows[1:] != rows[:-1] + 1)
+        first = np.flatnonzero(new)
+        last = np.r_[first[1:], len(rows)] - 1
+        # every rectangle's corners from one list of pixel edges, so neighbours share theirs
+        # exactly and no seam shows between them
+        n_rows, n_cols = mask.shape
+        x = ((np.linspace(*image.x_range, n_cols + 1) - self.left) * self.scale).tolist()
+        y = ((self.high - np.linspace(image.y_range[1], image.y_range[0], n_rows + 1)) * self.scale).tolist()
+        runs = np.column_stack([starts[first], ends[first], rows[first], rows[last] + 1]).tolist()
+        d = "".join(
+            f"M{x[c0]:.1f},{y[r0]:.1f}H{x[c1]:.1f}V{y[r1]:.1f}H{x[c0]:.1f}z" for c0, c1, r0, r1 in runs
+        )
+        return f'<path d="{d}" {ESTIMATE_STYLE}/>'
+
+
+def _panel(frame: _Frame, episode: EpisodeRecord, its: list[Iteration], i: int, ev: Evaluation) -> str:
+    """What iteration i's frame shows, in the frame's pixels."""
+    scene, it = ev.scene, its[i]
+    (x0, y0), (x1, y1) = frame.px(np.array([scene.meat_lower, scene.meat_upper]))
+    parts = [
+        f'<rect x="{x0:.1f}" y="{y1:.1f}" width="{x1 - x0:.1f}" height="{y0 - y1:.1f}" {MEAT_STYLE}/>',
+        '<use xlink:href="#core"/>',
+    ]
     estimate = _estimate_for(episode, it)
     if estimate is not None and estimate.any():
-        ax.imshow(
-            np.ma.masked_where(~estimate, np.ones(estimate.shape)),
-            extent=(*image.x_range, *image.y_range),  # row 0 at the top, as ImageConfig says
-            origin="upper",
-            cmap=ListedColormap([ESTIMATE]),
-            alpha=0.45,
-            interpolation="nearest",
-            zorder=2,
-        )
+        parts.append(frame.mask(estimate, ev.image))
     for earlier in its[:i]:
         path = np.vstack(
             [_pose_before(episode, earlier.start), episode.poses[earlier.start : earlier.retract_from]]
         )
-        ax.plot(path[:, 0], path[:, 1], color=EARLIER_PATH, lw=1.2, zorder=3)
+        parts.append(frame.polyline(path, EARLIER_STYLE))
     forward = np.vstack([_pose_before(episode, it.start), episode.poses[it.start : it.retract_from]])
-    ax.plot(forward[:, 0], forward[:, 1], color=FORWARD_PATH, lw=1.6, zorder=4)
-    tip, spine = np.asarray(kinematics.blade_points(forward[-1][None], 2, scene.blade_height))[0]
-    ax.plot([tip[0], spine[0]], [tip[1], spine[1]], color=BLADE, lw=1.2, alpha=0.8, zorder=3)
+    parts.append(
+        frame.polyline(np.asarray(kinematics.blade_points(forward[-1], 2, scene.blade_height)), BLADE_STYLE)
+    )
+    parts.append(frame.polyline(forward, FORWARD_STYLE))
     if it.retract_from < it.stop:
         back = np.vstack([_pose_before(episode, it.retract_from), episode.poses[it.retract_from : it.stop]])
-        ax.plot(back[:, 0], back[:, 1], color=RETRACT_PATH, lw=1.6, zorder=5)
+        parts.append(frame.polyline(back, RETRACT_STYLE))
     contacts = episode.contact[: it.stop][episode.collision[: it.stop]]
     contacts = contacts[np.all(np.isfinite(contacts), axis=1)]
-    ax.plot(contacts[:, 0], contacts[:, 1], "x", color=CONTACT, ms=6, mew=1.5, zorder=6)
-    xlim, ylim = _view(scene)
-    ax.set_xlim(*xlim)
-    ax.set_ylim(*ylim)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ending = "collision" if it.collided else "end"
-    ax.set_title(f"iteration {i + 1} ({it.stop - it.start} moves, {ending})", fontsize=TITLE_PT)
+    if len(contacts):
+        crosses = "".join(_cross(x, y) for x, y in frame.px(contacts).tolist())
+        parts.append(f'<path d="{crosses}" {CONTACT_STYLE}/>')
+    return "".join(parts)
 
 
-LEGEND = [
-    Patch(color=TRUE_CORE, label="true core"),
-    Patch(color=ESTIMATE, alpha=0.45, label="estimated core"),
-    Line2D([], [], color=FORWARD_PATH, lw=1.6, label="forward path"),
-    Line2D([], [], color=EARLIER_PATH, lw=1.2, label="earlier forward path"),
-    Line2D([], [], color=RETRACT_PATH, lw=1.6, label="retraction"),
-    Line2D([], [], color=CONTACT, marker="x", ls="", label="contact"),
-]
+def _cross(x: float, y: float) -> str:
+    r, s = CROSS_PX / 2, CROSS_PX
+    return f"M{x - r:.1f},{y - r:.1f}l{s:.1f},{s:.1f}m0,{-s:.1f}l{-s:.1f},{s:.1f}"
+
+
+def _text(x: float, y: float, px: int, text: str, kind: str, anchor: str = "middle") -> str:
+    """A text at baseline y, its size in px on the element itself, its content escaped."""
+    return (
+        f'<text class="{kind}" x="{x:.1f}" y="{y:.1f}" font-size="{px}px" text-anchor="{anchor}">'
+        f"{html.escape(text)}</text>"
+    )
+
+
+Key = Callable[[float, float, float], str]  # a legend entry's handle at (left, middle, length)
+
+
+def _patch(style: str) -> Key:
+    side = 0.7 * LEGEND_PX
+    return lambda x, y, w: (
+        f'<rect x="{x:.1f}" y="{y - side / 2:.1f}" width="{w:.1f}" height="{side:.1f}" {style}/>'
+    )
+
+
+def _line(style: str) -> Key:
+    return lambda x, y, w: f'<path d="M{x:.1f},{y:.1f}h{w:.1f}" {style}/>'
+
+
+def _marker(x: float, y: float, w: float) -> str:
+    return f'<path d="{_cross(x + w / 2, y)}" {CONTACT_STYLE}/>'
+
+
+LEGEND: tuple[tuple[str, Key], ...] = (
+    ("true core", _patch(f'fill="{TRUE_CORE}"')),
+    ("estimated core", _patch(ESTIMATE_STYLE)),
+    ("forward path", _line(FORWARD_STYLE)),
+    ("earlier forward path", _line(EARLIER_STYLE)),
+    ("retraction", _line(RETRACT_STYLE)),
+    ("contact", _marker),
+)
+
+
+def _legend(width: int, height: int, ncol: int) -> str:
+    """The keys in `ncol` columns filled top to bottom, as matplotlib's legend, centred at the
+    bottom; a column as wide as its widest entry."""
+    rows = math.ceil(len(LEGEND) / ncol)
+    handle, pad, spacing = 1.5 * LEGEND_PX, 0.8 * LEGEND_PX, 1.2 * LEGEND_PX
+    columns = [LEGEND[c * rows : (c + 1) * rows] for c in range(ncol)]
+    widths = [max(handle + pad + _text_width(name, LEGEND_PX) for name, _ in column) for column in columns]
+    x = (width - sum(widths) - spacing * (ncol - 1)) / 2
+    parts = []
+    for column, column_width in zip(columns, widths, strict=True):
+        for r, (name, key) in enumerate(column):
+            baseline = height - LEGEND_BOTTOM_PX - (rows - 1 - r) * LEGEND_ROW_PX
+            parts.append(key(x, baseline - 0.35 * LEGEND_PX, handle))
+            parts.append(_text(x + handle + pad, baseline, LEGEND_PX, name, "legend", anchor="start"))
+        x += column_width + spacing
+    return "".join(parts)
 
 
 def panel_grid(n: int) -> tuple[int, int]:
@@ -249,56 +363,54 @@ def panel_grid(n: int) -> tuple[int, int]:
 
 
 def plot_episode(ev: Evaluation, e: int, cores: CoreSet, path: Path) -> Path:
-    """Fig. 6/7 for episode `e`: one panel per iteration, at most MAX_COLUMNS to a row.
+    """Fig. 6/7 for episode `e`, written to `path` as SVG: one panel per iteration, at most
+    MAX_COLUMNS to a row.
 
-    The layout is fixed, in inches, not tight_layout (a seventh of a page's drawing time): each
-    panel's frame has the scene's aspect, so set_aspect("equal") leaves it where it is put, and
-    each row's titles get their own band above it, clear of the row before.
+    Hand-written SVG, not matplotlib, which took ~0.3 s a figure (a report draws hundreds). The
+    layout is fixed, in pixels: each frame has the scene's aspect, each row's titles their own
+    band above it, clear of the row before, and a full row fills the report's COLUMN_PX, where
+    the page shows the figure at its own pixels.
     """
     episode = ev.episode(e)
     its = iterations(episode.move, episode.collision) or [Iteration(0, 0, 0, False)]
     rows, cols = panel_grid(len(its))
     wide = max(cols, 2)  # one panel alone is narrower than the figure's title and legend
     ncol = len(LEGEND) if wide >= 3 else math.ceil(len(LEGEND) / 2)
-    (left, right), (low, high) = _view(ev.scene)
-    aspect = (high - low) / (right - left)
-    gap = 0.12  # between neighbouring frames
-    frame_w = PANEL_INCHES - gap
-    frame_h = frame_w * aspect
-    title_h = (1.3 * TITLE_PT + 10) / 72  # a line, matplotlib's title pad (6 pt) and 4 pt to spare
-    suptitle_h = (2 * 1.3 * SUPTITLE_PT + 10) / 72
-    legend_h = (math.ceil(len(LEGEND) / ncol) * 1.7 * LEGEND_PT + 10) / 72
-    width, height = PANEL_INCHES * wide, suptitle_h + rows * (title_h + frame_h) + legend_h
-    fig = plt.figure(figsize=(width, height))
-    x0 = (width - PANEL_INCHES * cols + gap) / 2
-    for k in range(len(its)):
+    frame = _Frame(ev.scene)
+    band = TITLE_BAND_PX + frame.height
+    legend_h = math.ceil(len(LEGEND) / ncol) * LEGEND_ROW_PX + LEGEND_BOTTOM_PX + 8  # 8: clear of the frames
+    width, height = PANEL_PX * wide, math.ceil(SUPTITLE_BAND_PX + rows * band + legend_h)
+    metrics, core = episode.metrics, episode.core_index
+    lines = (
+        f"{label(episode.method)} · core {core} ({episode.split}, {cores.category(core)}) · {episode.outcome}",
+        f"cut mass {metrics.get('cut_mass', math.nan):.2f}, {int(np.sum(episode.collision))} collisions,"
+        f" {len(episode.move)} moves",
+    )
+    parts = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" xmlns:xlink="http://www.w3.org/1999/xlink"'
+        f' width="{width}" height="{height}" viewBox="0 0 {width} {height}" font-family="{FONT}">',
+        f'<defs><clipPath id="frame"><rect width="{frame.width:.1f}" height="{frame.height:.1f}"/></clipPath>'
+        f'<polygon id="core" points="{_points(frame.px(cores.contour(core)))}" fill="{TRUE_CORE}"/></defs>',
+        f'<rect width="{width}" height="{height}" fill="white"/>',
+        *(
+            _text(width / 2, SUPTITLE_TOP_PX + k * 1.3 * SUPTITLE_PX, SUPTITLE_PX, line, "suptitle")
+            for k, line in enumerate(lines)
+        ),
+    ]
+    x0 = (width - PANEL_PX * cols + GAP_PX) / 2
+    for k, it in enumerate(its):
         row, col = divmod(k, cols)
-        bottom = height - suptitle_h - (row + 1) * (title_h + frame_h)
-        ax = fig.add_axes(
-            ((x0 + col * PANEL_INCHES) / width, bottom / height, frame_w / width, frame_h / height)
+        title = f"iteration {k + 1} ({it.stop - it.start} moves, {'collision' if it.collided else 'end'})"
+        parts.append(
+            f'<g class="panel" transform="translate({x0 + col * PANEL_PX:.1f},'
+            f'{SUPTITLE_BAND_PX + row * band + TITLE_BAND_PX:.1f})">'
+            + _text(frame.width / 2, -TITLE_PAD_PX, TITLE_PX, title, "title")
+            + f'<g clip-path="url(#frame)">{_panel(frame, episode, its, k, ev)}</g>'
+            f'<rect class="frame" width="{frame.width:.1f}" height="{frame.height:.1f}" {FRAME_STYLE}/></g>'
         )
-        _draw_iteration(ax, episode, its, k, ev, cores)
-    metrics = episode.metrics
-    fig.suptitle(
-        f"{label(episode.method)} · core {episode.core_index} ({episode.split}, {cores.category(episode.core_index)})"
-        f" · {episode.outcome}\ncut mass {metrics.get('cut_mass', math.nan):.2f},"
-        f" {int(np.sum(episode.collision))} collisions, {len(episode.move)} moves",
-        fontsize=SUPTITLE_PT,
-        y=1 - 4 / 72 / height,
-    )
-    fig.legend(
-        handles=LEGEND,
-        loc="lower center",
-        ncol=ncol,
-        fontsize=LEGEND_PT,
-        frameon=False,
-        handlelength=1.5,
-        columnspacing=1.2,
-        borderaxespad=0.2,
-    )
+    parts += [_legend(width, height, ncol), "</svg>\n"]
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=PANEL_DPI)
-    plt.close(fig)
+    path.write_text("\n".join(parts), encoding="utf-8")
     return path
 
 

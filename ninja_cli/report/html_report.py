@@ -4,7 +4,7 @@ Static on purpose: plain files with relative links and inline CSS, no scripts an
 fetched, so a report opens offline, from an archive or a CI artifact, in any browser.
 
 Layout of `out/`: `index.html`, `figures/` (the summary and any extra figures), and
-`episodes/<method>-<core>.html` beside its `.png`.
+`episodes/<method>-<core>.html` beside its figure, `.svg`.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from ninja_cli.store.store import Dataset, Store
 
 HIGHER_IS_BETTER = frozenset({"completion", "cut_mass"})  # Table I's ↑ columns; the rest are ↓
 SUMMARY = "summary.png"
+FIGURE = ".svg"  # an episode figure's suffix (plot_episode writes SVG)
 SPLIT_ORDER = ("eval", "ood")  # the paper's in-distribution | OOD, then any other split
 
 CSS = (
@@ -183,7 +184,7 @@ def _episode_page(ev: Evaluation, episode: EpisodeRecord, cores: CoreSet, names:
         f"{nav}\n<h1>{_e(title)}</h1>\n"
         f'<p class="meta">episode {e + 1} of {len(ev)} in {_e(ev.dataset.ref)} ({_e(ev.env)} env)</p>\n'
         f"<table>{summary}</table>\n"
-        f'<figure><img src="{_href(name + ".png")}" alt="{_e(f"iterations of {title}")}">'
+        f'<figure><img src="{_href(name + FIGURE)}" alt="{_e(f"iterations of {title}")}">'
         "<figcaption>One panel per iteration: true core (grey), the estimate in use (brown), forward "
         "path (blue; earlier iterations lighter), retraction (red), contacts (×).</figcaption></figure>\n"
         f"<details><summary>Per-move table ({len(episode.move)} moves; collisions shaded, moves the "
@@ -287,7 +288,7 @@ def write_report(
     """Write the report into `out` (created if needed; an earlier report's files are
     overwritten) and return its index.html. `on_step(done, total)` counts the figures drawn.
     `workers` > 1 draws the episode figures in that many processes (a geometric-env table
-    at 50 + 50 cores has 500 of them, ~0.35 s each)."""
+    at 50 + 50 cores has 500 of them)."""
     missing = [str(p) for p in extra_figures if not Path(p).is_file()]
     if missing:
         raise NinjaError(f"extra figure(s) not found: {', '.join(missing)}")
@@ -304,7 +305,7 @@ def write_report(
         on_step(1, total)
     names = _page_names(ev)
     done = 1
-    for drawn in _draw_figures(ev, cores, [pages / f"{name}.png" for name in names], workers):
+    for drawn in _draw_figures(ev, cores, [pages / f"{name}{FIGURE}" for name in names], workers):
         done += drawn
         if on_step:
             on_step(done, total)
