@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
-import secrets
-import shutil
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,6 +19,7 @@ import torch
 
 from ninja_cli import presets, trajopt
 from ninja_cli.compute.executors import Executor
+from ninja_cli.compute.ray_loopback import loopback_cluster
 from ninja_cli.config import CoresConfig, Preset, SceneConfig
 from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.errors import NinjaError
@@ -137,63 +134,13 @@ def _demos_arrays(store: Store, ref: str) -> dict[str, np.ndarray]:
 
 @pytest.fixture()
 def ray_cluster(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
-    """A real Ray head node on loopback, as `ray start` makes one, stopped afterwards.
-
-    Ray enables token authentication by default and `ray start` refuses to run without a
-    token, so the cluster gets its own in its temp dir: the head inherits it through the
-    environment and this process's client reads it from there, whatever ~/.ray holds."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # Ray's socket paths must stay short
-    token = temp / "auth_token"
-    token.write_text(secrets.token_hex(32))
-    monkeypatch.setenv("RAY_AUTH_MODE", "token")
-    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
-    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)  # it would win over the file
-    log = temp / "head.log"
-    with log.open("wb") as out:
-        head = subprocess.Popen(
-            [
-                str(Path(sys.executable).with_name("ray")),
-                "start",
-                "--head",
-                "--block",
-                f"--port={port}",
-                "--node-ip-address=127.0.0.1",
-                "--num-cpus=2",
-                "--include-dashboard=false",
-                "--disable-usage-stats",
-                f"--temp-dir={temp}",
-            ],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-    try:
-        deadline = time.monotonic() + 60
-        while True:  # the head's GCS accepts connections once the cluster is up
-            with socket.socket() as sock:
-                if sock.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            assert head.poll() is None and time.monotonic() < deadline, (
-                f"the Ray head node did not start:\n{log.read_text(errors='replace')[-2000:]}"
-            )
-            time.sleep(0.5)
-        yield f"127.0.0.1:{port}"
-    finally:
-        _signal_group(head.pid, signal.SIGINT)  # `ray start --block` stops its processes on SIGINT
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            head.wait(30)
-        _signal_group(head.pid, signal.SIGKILL)  # whatever of the cluster outlived its head
-        head.wait()
-        shutil.rmtree(temp, ignore_errors=True)
-
-
-def _signal_group(pgid: int, sig: signal.Signals) -> None:
-    """Signal a process group that may already be gone."""
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(pgid, sig)
+    """A real Ray head node on loopback, as `ray start` makes one, stopped afterwards; this
+    process's client reads the cluster's own token (`ray_loopback`), whatever ~/.ray holds."""
+    with loopback_cluster(workers=0, cpus=2) as cluster:
+        for name, value in cluster.env.items():
+            monkeypatch.setenv(name, value)
+        monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)  # it would win over the file
+        yield cluster.address
 
 
 def test_executors_agree(two_core_store: Store, ray_cluster: str) -> None:

@@ -8,8 +8,10 @@ and local workers die with the driver (`ninja_cli.compute.workers`).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
+import sys
 from collections.abc import Callable, Iterator
 from enum import Enum
 from pathlib import Path
@@ -100,7 +102,38 @@ def _check_reachable(address: str) -> None:
         raise NinjaError(f"cannot reach a Ray cluster at {address}: {e.strerror or e}") from None
 
 
+# a job is a pure function of its inputs and only the driver persists results, so a job whose
+# worker or node died is safe to run again, on whichever node is left
+RAY_TASK_RETRIES = 3
+
+
+def _get(ray: Any, ref: Any) -> Any:
+    """A job's result. A job that raised raises the same (a NinjaError stays one line); one Ray
+    lost, with its worker or node, more often than it retries, is one line saying a rerun
+    resumes (both stages save each job as it finishes), not a page of Ray's traceback."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError:
+        raise
+    except ray.exceptions.RayError as e:
+        cause = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise NinjaError(
+            f"a Ray task was lost ({type(e).__name__}: {cause}) after up to {RAY_TASK_RETRIES} retries; "
+            "the finished jobs are saved: rerun the same command to do the rest"
+        ) from None
+
+
 def _run_ray(
+    fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None
+) -> Iterator:
+    """Ray's driver prints the cluster's error messages (a task retried after its node died)
+    on stdout, whatever log_to_driver says, and stdout is where --json output goes: while
+    Ray runs, stdout is stderr."""
+    with contextlib.redirect_stdout(sys.stderr):
+        yield from _ray_session(fn, jobs, workers, address)
+
+
+def _ray_session(
     fn: Callable[..., Any], jobs: list[dict[str, Any]], workers: int, address: str | None
 ) -> Iterator:
     try:
@@ -121,13 +154,13 @@ def _run_ray(
                 f"cannot reach a Ray cluster at {address or 'a new local instance'}: {e}"
             ) from None
     try:
-        remote = ray.remote(num_cpus=1)(fn)
+        remote = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES)(fn)
         refs = {remote.remote(**job, progress=None): job for job in jobs}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:
                 job = refs.pop(ref)
-                yield job, ray.get(ref)
+                yield job, _get(ray, ref)
     finally:
         if started_here:
             ray.shutdown()
