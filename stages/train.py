@@ -4,7 +4,7 @@ optimize-demos → augment-tolerance (non-adaptive, adaptive) → train-policy (
 adaptive), and train-estimator → train-policy (the RL baseline). A stage whose inputs and
 parameters match a committed version is not run again (like `dvc repro`): its version is
 reused, so a second identical call does no work and an interrupted one picks up where it
-stopped (each long stage also resumes inside). The adaptive policy is trained last, so on a
+stopped (each long stage also resumes inside). The adaptive policy is committed last, so on a
 fresh store `policy@latest` is RoboNinja's policy; `roboninja evaluate` picks each method's
 policy by kind.
 
@@ -12,15 +12,17 @@ The stages form two chains that meet only at the end: the estimator needs nothin
 cores, and the RL baseline nothing but the cores and the estimator. With `--workers` ≥ 2 on
 the CPU the estimator → RL chain runs in its own process on one core (one torch thread: SAC
 is serial anyway, `train_rl.CPU_THREADS`) while this process optimizes the demos on the other
-workers and trains the non-adaptive policy; the adaptive one follows on every core once both
-chains are done. Run one after another, the second core idled through the RL stage and most
-of the estimator's (a torch thread beside a busy one gains little, docs/benchmarks.md).
+workers, then trains the non-adaptive and the adaptive policy on one thread each; the adaptive
+one waits for the RL baseline only to commit. Run one after another, the second core idled
+through the RL stage and most of the estimator's (a second torch thread gains little on these
+networks, docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -78,8 +80,10 @@ def policy_job(
     device: str,
     tensorboard: Path | None,
     progress,
+    before_commit: Callable[[], None] | None = None,
 ) -> StageRow:
-    """Train (or reuse) one policy and return its row (RL on one torch thread, `train_rl.CPU_THREADS`)."""
+    """Train (or reuse) one policy and return its row (RL on one torch thread, `train_rl.CPU_THREADS`);
+    `before_commit`: see `train_policy.run`."""
     store = _store(root)
 
     def on_step(*message) -> None:
@@ -106,6 +110,7 @@ def policy_job(
         device=torch.device(device),
         tensorboard=tensorboard,
         on_step=on_step,
+        before_commit=before_commit,
     )
     free = pol.validation.get("eval", {}).get("0.005", {}).get("collision_free")
     return StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
@@ -256,9 +261,16 @@ def run(
         if on_step:
             on_step("roboninja train", done, 3, name)
 
-    def supervised(kind: str, data_refs: dict[str, str]) -> StageRow:
+    def supervised(kind: str, data_refs: dict[str, str], before_commit=None) -> StageRow:
         """The adaptive or non-adaptive policy, in this process."""
-        return policy_job(kind, **job, estimator_ref=None, data_ref=data_refs[kind], progress=_Calls(on_step))
+        return policy_job(
+            kind,
+            **job,
+            estimator_ref=None,
+            data_ref=data_refs[kind],
+            progress=_Calls(on_step),
+            before_commit=before_commit,
+        )
 
     if demo_settings.workers >= 2 and device.type == "cpu":
         # the estimator → RL chain on one core, in its own process; the demos on the others
@@ -277,7 +289,8 @@ def run(
                     chain.get()  # the other chain failed: its error now, not after another policy
                 torch.set_num_threads(POLICY_THREADS)
                 non_adaptive = supervised("non_adaptive", data_refs)
-                stage_progress("train-estimator → rl", 1)
+                stage_progress("train-policy adaptive ‖ rl", 2)
+                adaptive = supervised("adaptive", data_refs, before_commit=chain.wait)  # commits last
                 est_row, rl_row = chain.get()
             finally:
                 torch.set_num_threads(threads)
@@ -290,8 +303,8 @@ def run(
         non_adaptive = supervised("non_adaptive", data_refs)
         stage_progress("train-estimator → rl", 1)
         est_row, rl_row = estimator_chain(**estimator_job, progress=_Calls(on_step))
-    stage_progress("train-policy adaptive", 2)  # last, on every core: it is `@latest`
-    adaptive = supervised("adaptive", data_refs)
+        stage_progress("train-policy adaptive", 2)  # last: it is `@latest`
+        adaptive = supervised("adaptive", data_refs)
     stage_progress("done", 3)
     summary.stages = [*demo_rows, est_row, non_adaptive, rl_row, adaptive]
     summary.seconds = time.perf_counter() - t_all

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -52,7 +53,10 @@ def run(
     resume: bool = True,
     tensorboard: Path | None = None,
     on_step: Progress | None = None,
+    before_commit: Callable[[], None] | None = None,
 ) -> PolicySummary:
+    """`before_commit` runs between training and the commit: `roboninja train` waits there for
+    the RL baseline, so the adaptive policy trains beside it and still commits last."""
     t0 = time.perf_counter()
     requested = settings.train.precision
     settings = dataclasses.replace(settings, train=resolved(settings.train, device))
@@ -120,6 +124,8 @@ def run(
             if cores.indices(split)
         }
         log.hparams({"kind": kind, **params}, validation)
+    if before_commit is not None:
+        before_commit()
     with writer(store, "policy", stage=STAGE, params=params, parents=[data_ds]) as w:
         write_weights(w, net.cpu())
         w.array("history/train_loss", np.asarray(history.train_loss, np.float64))

@@ -32,7 +32,7 @@ def train(
         typer.Option(
             help="Cores to use. With 2 or more on the CPU, the estimator and then the RL baseline"
             " train on one core while optimize-demos runs on the others (Ray tasks with --executor"
-            " ray) and the non-adaptive policy follows the demos there."
+            " ray), which then train the non-adaptive and adaptive policies."
         ),
     ] = 1,
     executor: Annotated[
