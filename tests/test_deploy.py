@@ -92,6 +92,24 @@ def _controller_factory(config, scene):
     return factory("sim", config, scene)
 
 
+def _deploy_core_0(store: Store, config_path: Path, max_moves: int, on_move=None):
+    """`deploy.run` in this process on the twin, core 0 of cores@latest."""
+    from ninja_cli.datasets.coreset import CoreSet
+
+    config = load_config(config_path)
+    scene = CoreSet(store.open("cores@latest")).scene
+    return deploy.run(
+        store,
+        "sim",
+        config,
+        controller_factory=_controller_factory(config, scene),
+        cores_ref="cores@latest",
+        indices=[0],
+        loop=LoopConfig(max_moves=max_moves),
+        on_move=on_move,
+    )
+
+
 def test_twin_deploy_through_a_separate_sensor_server(store: Store, twin, cli, tmp_path: Path) -> None:
     _, config_path = twin
     result = subprocess.run(
@@ -126,19 +144,7 @@ def test_the_runs_read_as_a_diffusion_policy_replay_buffer(store: Store, twin) -
     """Issue #19 §8: a deploy's rows carry data/action as evaluate's do (one episode writer), read
     by the rules of diffusion_policy's ReplayBuffer and SequenceSampler."""
     _, config_path = twin
-    config = load_config(config_path)
-    from ninja_cli.datasets.coreset import CoreSet
-
-    scene = CoreSet(store.open("cores@latest")).scene
-    summary = deploy.run(
-        store,
-        "sim",
-        config,
-        controller_factory=_controller_factory(config, scene),
-        cores_ref="cores@latest",
-        indices=[0],
-        loop=LoopConfig(max_moves=40),
-    )
+    summary = _deploy_core_0(store, config_path, 40)
     ds = store.open(summary.ref, expect_kind="runs")
     assert ds.attrs["schema"] == {"name": "roboninja.runs", "version": 2}
     assert check_episode_dataset(ds.path, ds.attrs["scene"]) == ds.group["data/pose"].shape[0]
@@ -146,10 +152,6 @@ def test_the_runs_read_as_a_diffusion_policy_replay_buffer(store: Store, twin) -
 
 def test_sensor_server_killed_mid_cut_stops_within_300_ms(store: Store, twin) -> None:
     server, config_path = twin
-    config = load_config(config_path)
-    from ninja_cli.datasets.coreset import CoreSet
-
-    scene = CoreSet(store.open("cores@latest")).scene
     killed: list[float] = []
 
     def on_move(_label: str, moves: int) -> None:
@@ -158,16 +160,7 @@ def test_sensor_server_killed_mid_cut_stops_within_300_ms(store: Store, twin) ->
             killed.append(time.time())
 
     with pytest.raises(deploy.DeployStopped) as stopped:
-        deploy.run(
-            store,
-            "sim",
-            config,
-            controller_factory=_controller_factory(config, scene),
-            cores_ref="cores@latest",
-            indices=[0],
-            loop=LoopConfig(max_moves=400),
-            on_move=on_move,
-        )
+        _deploy_core_0(store, config_path, 400, on_move)
     summary = stopped.value.summary
     assert "silent" in summary.stop_reason
     group = store.open(summary.ref, expect_kind="runs").group
