@@ -3,10 +3,11 @@
     python benchmarks/sac_step.py                      # batches 64, 128, 256 at 32 px, one thread
     python benchmarks/sac_step.py --resolution 64 --batches 128 --threads 2
 
-SB3's SAC with our networks (`rl.networks`) on random observations of the training env's shape:
-the buffer is filled, then `train(gradient_steps=N)` is timed. The first batch size is the
-reference; each other's cost is printed as a ratio to it, beside the ratio of the batch sizes
-(a ratio well below the batch ratio means the step is bound by per-call overhead, not compute).
+SB3's SAC and our `LeanSAC` (`rl.sac`, the stage's) with our networks (`rl.networks`) on random
+observations of the training env's shape: the buffer is filled, then `train(gradient_steps=N)`
+is timed, best of `--repeats`, the two alternating. Per batch size it prints both and the ratio
+lean / SB3; then each batch's lean cost as a ratio to the first batch's, beside the ratio of the
+batch sizes (well below the batch ratio: the step is bound by per-call overhead, not compute).
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.sac.policies import SACPolicy
 
+from ninja_cli.learning.nets.precision import cpu_info
 from ninja_cli.learning.rl.networks import SACNetConfig, action_space, observation_space, policy_kwargs
+from ninja_cli.learning.rl.sac import LeanSAC
 
 
 class RandomImages(gym.Env):
@@ -37,8 +40,8 @@ class RandomImages(gym.Env):
         return self.observation_space.sample(), 0.0, False, False, {}
 
 
-def step_seconds(resolution: int, batch: int, steps: int) -> float:
-    model = SAC(
+def built(cls: type[SAC], resolution: int, batch: int) -> SAC:
+    model = cls(
         SACPolicy,
         RandomImages(resolution),
         buffer_size=4 * batch + 1000,
@@ -49,6 +52,10 @@ def step_seconds(resolution: int, batch: int, steps: int) -> float:
         device="cpu",
     )
     model.learn(4 * batch + 10)  # fills the buffer (and warms the kernels up)
+    return model
+
+
+def step_seconds(model: SAC, batch: int, steps: int) -> float:
     t0 = time.perf_counter()
     model.train(gradient_steps=steps, batch_size=batch)
     return (time.perf_counter() - t0) / steps
@@ -59,17 +66,25 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=32, help="the quick preset's RL image size")
     parser.add_argument("--batches", default="64,128,256", help="the first is the reference")
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="the RL stage runs on one")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     batches = [int(b) for b in args.batches.split(",")]
+    cpu = cpu_info()
+    print(f"CPU: {cpu.model} ({cpu.capability})")
     print(f"SAC gradient step, {args.resolution} px, {args.threads} torch thread(s), {args.steps} steps each")
     reference = None
     for batch in batches:
-        seconds = step_seconds(args.resolution, batch, args.steps)
-        reference = reference or (batch, seconds)
+        models = {"sb3": built(SAC, args.resolution, batch), "lean": built(LeanSAC, args.resolution, batch)}
+        best = {name: float("inf") for name in models}
+        for _ in range(args.repeats):
+            for name, model in models.items():
+                best[name] = min(best[name], step_seconds(model, batch, args.steps))
+        reference = reference or (batch, best["lean"])
         print(
-            f"  batch {batch:4d}: {1000 * seconds:6.1f} ms a step, ×{seconds / reference[1]:.2f} batch"
+            f"  batch {batch:4d}: SB3 {1000 * best['sb3']:6.1f} ms, lean {1000 * best['lean']:6.1f} ms"
+            f" (×{best['lean'] / best['sb3']:.2f}); lean ×{best['lean'] / reference[1]:.2f} batch"
             f" {reference[0]}'s time for ×{batch / reference[0]:.0f} its samples"
         )
 

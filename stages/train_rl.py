@@ -48,6 +48,7 @@ from ninja_cli.learning.nets.training import load_checkpoint, save_checkpoint
 from ninja_cli.learning.rl.energy import EnergyModel
 from ninja_cli.learning.rl.gym_env import CuttingEnv
 from ninja_cli.learning.rl.networks import SACNetConfig, architecture, policy_kwargs, resolution_for
+from ninja_cli.learning.rl.sac import UPDATE, LeanSAC, plain_state
 from ninja_cli.learning.settings import RLSettings
 from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.runs import RunDir
@@ -228,7 +229,7 @@ def train_seed(
 ) -> tuple[SAC, _Record, float]:
     """One SAC run, resumed from `run_dir`'s checkpoint of this seed if it holds one, or taken
     whole from its finished policy there; returns the model, its record and the wall time."""
-    model = SAC(
+    model = LeanSAC(
         SACPolicy,
         env,
         learning_rate=settings.learning_rate,
@@ -300,6 +301,7 @@ def run(
         "net": asdict(net),
         "energy": asdict(energy),
         "precision": used.value,
+        "update": UPDATE,
     }
     existing = find_matching(store, "policy", STAGE, params, [cores_ds, est_ds])
     if existing is not None:
@@ -328,10 +330,10 @@ def run(
         "learn_cores": learn,
         "held_out_cores": held,
     }
-    state = model.policy.state_dict()
+    state = plain_state(model.policy)
     with writer(store, "policy", stage=STAGE, params=params, parents=[cores_ds, est_ds]) as w:
-        for name, tensor in state.items():
-            w.array(f"weights/{name}", tensor.detach().cpu().numpy(), compress=False)
+        for name, array in state.items():
+            w.array(f"weights/{name}", array, compress=False)
         w.array("history/train_loss", np.asarray(record.losses, np.float64))
         w.array("history/val_loss", np.zeros(0))
         w.attrs.update(

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from stable_baselines3 import SAC
 
 from ninja_cli import presets
 from ninja_cli.config import ImageConfig, Preset, SceneConfig
 from ninja_cli.learning.rl.energy import EnergyModel
 from ninja_cli.learning.rl.gym_env import CuttingEnv, EnvConfig
 from ninja_cli.learning.rl.networks import SACNetConfig, policy_kwargs
+from ninja_cli.learning.rl.sac import LeanSAC
 from ninja_cli.learning.settings import RLSettings
 from ninja_cli.store import Store
 from ninja_cli.store.runs import RUNS_DIR
@@ -36,10 +36,10 @@ def _no_core(contacts: list[np.ndarray], threshold: float) -> np.ndarray:
     return np.zeros((len(contacts), IMAGE.resolution, IMAGE.resolution), bool)
 
 
-def _model(seed: int = 0) -> SAC:
+def _model(seed: int = 0) -> LeanSAC:
     box = np.array([[0.47, 0.05], [0.53, 0.05], [0.53, 0.1], [0.47, 0.1]])
     env = CuttingEnv([box], _no_core, IMAGE, SceneConfig(), EnvConfig(max_resolution=32), EnergyModel())
-    return SAC(
+    return LeanSAC(
         train_rl.SACPolicy,
         env,
         buffer_size=200,

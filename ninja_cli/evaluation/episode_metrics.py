@@ -21,7 +21,7 @@ from ninja_cli import kinematics
 from ninja_cli.config import ImageConfig, SceneConfig
 from ninja_cli.evaluation.closed_loop import FORWARD, Episode
 from ninja_cli.geometry.raster import world_to_pixel
-from ninja_cli.objectives import cuttable_region, left_of_path
+from ninja_cli.objectives import CutRegion, cuttable_region, left_of_path
 
 METRIC_NAMES = (
     "completion",
@@ -49,9 +49,12 @@ def forward_path(start: np.ndarray, poses: np.ndarray, move: np.ndarray) -> np.n
     return np.stack(path)
 
 
-def cut_so_far(path: np.ndarray, contour: np.ndarray | None, scene: SceneConfig) -> float:
-    """Fraction of the cuttable flesh left of `path` and above the height where it ends."""
-    region = cuttable_region(contour, scene)
+def cut_so_far(
+    path: np.ndarray, contour: np.ndarray | None, scene: SceneConfig, region: CutRegion | None = None
+) -> float:
+    """Fraction of the cuttable flesh left of `path` and above the height where it ends.
+    `region`: `cuttable_region(contour, scene)` if the caller keeps it (the RL env, every step)."""
+    region = cuttable_region(contour, scene) if region is None else region
     if region.area <= 0:
         return 0.0
     return float(region.polygon.intersection(left_of_path(path, scene, to_board=False)).area / region.area)

@@ -51,6 +51,7 @@ from ninja_cli.learning.rl.networks import (
     observe,
     resolution_for,
 )
+from ninja_cli.objectives import cuttable_region
 
 _LOOP = LoopConfig()
 
@@ -103,6 +104,7 @@ class CuttingEnv(gym.Env):
             raise ValueError("the RL environment needs at least one core")
         self.contours = [np.asarray(c, np.float64) for c in contours]
         self.cores = np.array([shapely.Polygon(c) for c in self.contours], dtype=object)
+        self.regions = [cuttable_region(c, scene) for c in self.contours]  # 0.6 ms a step otherwise
         self.estimate = estimate
         self.image, self.scene, self.config = image, scene, config
         self.energy = energy or EnergyModel()
@@ -160,7 +162,8 @@ class CuttingEnv(gym.Env):
         truncated = not terminated and self._moves >= self.config.max_moves
         if truncated:
             outcome = "step_cap"
-        self._cut = cut_so_far(np.stack(self._path), self.contours[self._core], self.scene)
+        core = self.contours[self._core]
+        self._cut = cut_so_far(np.stack(self._path), core, self.scene, self.regions[self._core])
         reward = (self._cut - cut_before) - self.config.energy_weight * (self._energy - energy_before)
         return (
             self._observation(),
