@@ -9,6 +9,7 @@ Paths are poses (T + 1, 3) from `kinematics.poses_from_actions`, scene units.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,16 +38,32 @@ def cut_loss(poses: torch.Tensor, scene: SceneConfig, boundary_x: float = 0.5) -
     return trapezoids.sum() + gap[-1] * (y[-1] - scene.meat_lower[1])
 
 
+@functools.lru_cache(maxsize=64)
+def _segment_tree(contour_bytes: bytes) -> shapely.STRtree:
+    a = np.frombuffer(contour_bytes, np.float64).reshape(-1, 2)
+    return shapely.STRtree(shapely.linestrings(np.stack([a, np.roll(a, -1, 0)], 1)))
+
+
 def polygon_distance(points: torch.Tensor, contour: np.ndarray) -> torch.Tensor:
-    """Exact signed distance (negative inside) from points (M, 2) to a polygon; differentiable."""
-    a = torch.as_tensor(contour, dtype=points.dtype, device=points.device)
-    b = torch.roll(a, -1, 0)
-    ab = b - a  # (S, 2)
-    ap = points[:, None, :] - a[None]  # (M, S, 2)
+    """Exact signed distance (negative inside) from points (M, 2) to a polygon; differentiable.
+
+    Each point's nearest segment is found by a GEOS tree outside the autograd graph, and only
+    the distance to it is differentiated: the minimum over segments has its gradient through
+    that segment alone, so values and gradients are those of differentiating all M × S
+    distances (to float rounding), at a fraction of the cost."""
+    pts = points.detach().cpu().numpy().astype(np.float64)
+    a_np = np.ascontiguousarray(contour, np.float64)
+    query, segment = _segment_tree(a_np.tobytes()).query_nearest(shapely.points(pts))
+    nearest = np.empty(len(pts), np.int64)
+    nearest[query] = segment  # a tie is a vertex two segments share: the same distance either way
+    a = torch.as_tensor(a_np[nearest], dtype=points.dtype, device=points.device)
+    ab = torch.as_tensor(
+        np.roll(a_np, -1, 0)[nearest] - a_np[nearest], dtype=points.dtype, device=points.device
+    )
+    ap = points - a
     t = torch.clamp((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-30), 0.0, 1.0)
-    diff = ap - t[..., None] * ab
-    dist = torch.sqrt((diff * diff).sum(-1).min(dim=1).values + 1e-30)
-    pts = points.detach().cpu().numpy()
+    diff = ap - t[:, None] * ab
+    dist = torch.sqrt((diff * diff).sum(-1) + 1e-30)
     inside = shapely.contains_xy(shapely.Polygon(contour), pts[:, 0], pts[:, 1])
     sign = torch.as_tensor(np.where(inside, -1.0, 1.0), dtype=points.dtype, device=points.device)
     return sign * dist

@@ -50,10 +50,16 @@ class TrajOptConfig:
     betas: tuple[float, float] = (0.9, 0.99)  # the original's Adam
     history_tail: int = 50  # last iterations whose actions are kept (policy augmentation)
     divergence_factor: float = 1e3  # a loss this many times the initial one has diverged
+    warm_iters: int = 0  # iterations of the kinematic terms alone (no simulator) before `iters`
+    blade_points: int = 5  # blade samples of L_col, tip to spine (the original's 5)
 
     def __post_init__(self) -> None:
-        if self.iters < 1 or self.n_actions < 1:
-            raise ValueError("iters and n_actions must be at least 1")
+        if self.iters < 1 or self.n_actions < 1 or self.warm_iters < 0:
+            raise ValueError("iters and n_actions must be at least 1, warm_iters at least 0")
+        if self.blade_points < 2:
+            raise ValueError(
+                f"the collision loss needs ≥ 2 blade points (tip and spine), got {self.blade_points}"
+            )
         if not 0 < self.lr <= 1:
             raise ValueError(f"lr must be in (0, 1], got {self.lr!r}")
         if self.energy_weight < 0 or self.collision_weight < 0:
@@ -148,8 +154,9 @@ def optimize_batch(
     u0, ux0 = initial_parameters(cfg, scene)
     u = np.repeat(u0[None], n, axis=0)
     ux = np.full(n, ux0)
-    adam = _Adam(0.0, cfg.betas)
     lr = np.array(lrs)
+    warm_start(u, ux, contours, cfg, scene, lr)
+    adam = _Adam(0.0, cfg.betas)
     history = np.zeros((n, cfg.iters, len(TERMS)))
     tail = min(cfg.history_tail, cfg.iters)
     tail_actions = np.zeros((n, tail, T, 2))
@@ -166,11 +173,8 @@ def optimize_batch(
         energy, sub_grad = sim.energy_and_grad(poses.detach().numpy(), energy_weights)
         totals = []
         for b in range(n):
-            cut = objectives.cut_loss(poses[b], scene)
-            col = objectives.collision_loss(poses[b], contours[b], scene)
-            rot, move = objectives.pre_contact_losses(poses[b], decoded[b][1], scene)
+            total, cut, col, rot, move = kinematic_loss(poses[b], decoded[b][1], contours[b], cfg, scene)
             e_term = float(energy[b].sum()) / (ORIGINAL_SUBSTEPS * T)
-            total = cut + cfg.collision_weight * col + cfg.rotation_weight * rot + cfg.move_weight * move
             totals.append(total)
             history[b, it] = [
                 float(total.detach()) + cfg.energy_weight * e_term,
@@ -239,6 +243,65 @@ def optimize_batch(
             )
         )
     return results
+
+
+def kinematic_loss(
+    poses: torch.Tensor, actions: torch.Tensor, contour: np.ndarray, cfg: TrajOptConfig, scene: SceneConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, L_m, L_col, L_rot, L_move): every term but the simulator's energy."""
+    cut = objectives.cut_loss(poses, scene)
+    col = objectives.collision_loss(poses, contour, scene, n_points=cfg.blade_points)
+    rot, move = objectives.pre_contact_losses(poses, actions, scene)
+    total = cut + cfg.collision_weight * col + cfg.rotation_weight * rot + cfg.move_weight * move
+    return total, cut, col, rot, move
+
+
+def energy_proxy(poses: torch.Tensor, actions: torch.Tensor, scene: SceneConfig) -> torch.Tensor:
+    """L_e's geometric stand-in for the warm start: the RL env's closed-form move energy
+    (`rl.energy.EnergyModel`, fitted to the demos' MPM energies: submerged blade, misaligned
+    with its travel, rotating), normalized as L_e is. Without it the warm start's path zigzags
+    (the kinematic terms do not see the blade inside the block), and 60 simulated iterations
+    did not undo it: 48% more energy at the same cut (docs/benchmarks.md)."""
+    from ninja_cli.learning.rl.energy import EnergyModel, submerged
+
+    model = EnergyModel()
+    inside = torch.as_tensor(submerged(poses[1:].detach().numpy(), scene), dtype=poses.dtype)
+    misalignment = torch.remainder(actions[:, 0] - actions[:, 1] + math.pi / 2, math.pi) - math.pi / 2
+    rotation = poses[1:, 2] - poses[:-1, 2]
+    energy = inside * (model.c0 + model.c1 * misalignment**2 + model.c2 * rotation**2)
+    return energy.sum() / (ORIGINAL_SUBSTEPS * len(actions))
+
+
+def warm_start(
+    u: np.ndarray,
+    ux: np.ndarray,
+    contours: list[np.ndarray],
+    cfg: TrajOptConfig,
+    scene: SceneConfig,
+    lr: np.ndarray,
+) -> None:
+    """`cfg.warm_iters` Adam iterations without the simulator, in place on (u, ux): the kinematic
+    terms and `energy_proxy` in place of L_e.
+
+    They cost milliseconds where a simulated iteration costs ~0.5 s, and they do what most
+    simulated iterations spend their time on: moving the path from the paper's initial design
+    towards the core while keeping clear of it. The simulated iterations then trade cut for
+    the real energy from there, with a fresh Adam."""
+    adam = _Adam(0.0, cfg.betas)
+    for _ in range(cfg.warm_iters):
+        ut = torch.tensor(u, dtype=torch.float64, requires_grad=True)
+        uxt = torch.tensor(ux, dtype=torch.float64, requires_grad=True)
+        total = ut.new_zeros(())
+        for b, contour in enumerate(contours):
+            start, actions = decode(ut[b], uxt[b], cfg, scene)
+            poses = kinematics.poses_from_actions(start, actions)
+            kinematic = kinematic_loss(poses, actions, contour, cfg, scene)[0]
+            total = total + kinematic + cfg.energy_weight * energy_proxy(poses, actions, scene)
+        total.backward()
+        g_u, g_x = ut.grad.numpy().copy(), uxt.grad.numpy().copy()
+        finite = np.isfinite(g_u).all(axis=(1, 2)) & np.isfinite(g_x)
+        g_u[~finite], g_x[~finite] = 0.0, 0.0
+        adam.step([u, ux], [g_u, g_x], lr)
 
 
 def is_finite_result(result: DemoResult) -> bool:

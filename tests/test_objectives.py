@@ -8,7 +8,8 @@ import shapely
 import torch
 
 from ninja_cli import kinematics, objectives
-from ninja_cli.config import SceneConfig
+from ninja_cli.config import CoresConfig, SceneConfig
+from ninja_cli.geometry.generate import generate_core
 from ninja_cli.sim import trajectories
 
 SCENE = SceneConfig()
@@ -73,6 +74,24 @@ def test_polygon_distance_matches_shapely() -> None:
     ref = shapely.distance(shapely.points(pts), ring)
     inside = shapely.contains_xy(shapely.Polygon(SQUARE), pts[:, 0], pts[:, 1])
     assert np.allclose(ours, np.where(inside, -ref, ref), atol=1e-12)
+
+
+def test_polygon_distance_differentiates_as_the_minimum_over_every_segment() -> None:
+    """Only the nearest segment is differentiated: the values and gradients of the brute-force
+    minimum over all M × S point-segment distances, on a 500-point core."""
+    contour = generate_core(CoresConfig(), SCENE, "train", "spline3", 0).contour
+    rng = np.random.default_rng(2)
+    pts = torch.tensor(rng.uniform([0.4, 0.0], [0.6, 0.2], (300, 2)), requires_grad=True)
+    a = torch.tensor(contour)
+    ab = torch.roll(a, -1, 0) - a
+    ap = pts[:, None, :] - a[None]
+    t = torch.clamp((ap * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+    brute = torch.sqrt(((ap - t[..., None] * ab) ** 2).sum(-1).min(dim=1).values + 1e-30)
+    (g_brute,) = torch.autograd.grad((brute**3).sum(), pts)
+    ours = objectives.polygon_distance(pts, contour)
+    (g_ours,) = torch.autograd.grad((ours.abs() ** 3).sum(), pts)
+    torch.testing.assert_close(ours.abs(), brute, rtol=0, atol=1e-15)
+    torch.testing.assert_close(g_ours, g_brute, rtol=1e-12, atol=1e-15)
 
 
 def test_cut_ratios_without_a_core() -> None:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from ninja_cli import presets, trajopt
+from ninja_cli import kinematics, objectives, presets, trajopt
 from ninja_cli.compute.executors import Executor
 from ninja_cli.compute.ray_loopback import loopback_cluster
 from ninja_cli.config import CoresConfig, Preset, SceneConfig
@@ -52,6 +52,28 @@ def test_optimizer_lowers_the_loss_and_beats_the_initial_path() -> None:
     assert result.collisions == 0 and not result.failed
     assert np.allclose(np.linalg.norm(np.diff(result.poses[:, :2], axis=0), axis=1), SCENE.step_length)
     assert cfg.start_x_bounds[0] <= result.start[0] <= cfg.start_x_bounds[1]
+
+
+def test_the_warm_start_moves_the_path_to_the_core_without_the_simulator() -> None:
+    """The quick preset's warm start: kinematic terms and the energy proxy only, clear of the
+    core (whole blade, 11 points), most of the cut gained before the first simulated iteration."""
+    contour = generate_core(CoresConfig(), SCENE, "train", "spline3", 0).contour
+    cfg = dataclasses.replace(presets.optimize(Preset.quick).traj, warm_iters=120)
+    u0, ux0 = trajopt.initial_parameters(cfg, SCENE)
+    u, ux = u0[None].copy(), np.array([ux0])
+    trajopt.warm_start(u, ux, [contour], cfg, SCENE, np.array([cfg.lr]))
+
+    def poses(u: np.ndarray, ux: np.ndarray) -> np.ndarray:
+        start, actions = trajopt.decode(torch.tensor(u[0]), torch.tensor(ux[0]), cfg, SCENE)
+        return kinematics.poses_from_actions(start, actions).numpy()
+
+    before, after = poses(u0[None], np.array([ux0])), poses(u, ux)
+    cut_before = objectives.geometric_cut_ratio(before, contour, SCENE)
+    cut_after = objectives.geometric_cut_ratio(after, contour, SCENE)
+    assert cut_after > cut_before + 0.2
+    assert trajopt.count_collisions(after, contour, SCENE) == 0
+    misaligned = np.abs(np.diff(u[0, :, 1])).sum()  # the travel's turning, radians / 1.57
+    assert misaligned < 3.0
 
 
 def test_a_demo_does_not_depend_on_its_batch() -> None:
@@ -89,7 +111,7 @@ def test_divergence_is_retried_at_half_the_learning_rate(monkeypatch: pytest.Mon
         return value * float("nan") if calls["n"] == 1 else value  # only the very first evaluation
 
     monkeypatch.setattr(trajopt.objectives, "cut_loss", flaky)
-    cfg = dataclasses.replace(TRAJ, iters=2)
+    cfg = dataclasses.replace(TRAJ, iters=2, warm_iters=0)  # the warm start skips non-finite steps
     [result] = trajopt.run_job([0], contours[:1], SIM, cfg, SCENE)
     assert not result.failed and result.lr == pytest.approx(cfg.lr / 2)
 

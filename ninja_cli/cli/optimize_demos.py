@@ -26,6 +26,20 @@ def optimize_demos(
         ),
     ] = Preset.quick,
     iters: Annotated[int | None, typer.Option(help="Adam iterations. Default: the preset's.")] = None,
+    warm_iters: Annotated[
+        int | None,
+        typer.Option(
+            help="Iterations on the path's kinematic terms alone (no simulator, milliseconds each) "
+            "before --iters: they move the path from the paper's initial design towards the core. "
+            "Default: the preset's (quick 240, paper 0)."
+        ),
+    ] = None,
+    blade_points: Annotated[
+        int | None,
+        typer.Option(
+            help="Blade samples of the collision loss, tip to spine. Default: the preset's (quick 11, paper 5)."
+        ),
+    ] = None,
     lr: Annotated[float, typer.Option(help="Adam learning rate on the normalized actions.")] = 1e-2,
     collision_weight: Annotated[float, typer.Option(help="η_col.")] = 2e4,
     energy_weight: Annotated[
@@ -64,7 +78,14 @@ def optimize_demos(
             raise ConfigError(f"--dim must be 2 or 3, got {dim}")
         if dim == 3:
             sim = dataclasses.replace(presets.simulator(preset, 3), max_actions=traj.n_actions)
-        traj = replace_checked(traj, iters=iters, lr=lr, collision_weight=collision_weight)
+        traj = replace_checked(
+            traj,
+            iters=iters,
+            warm_iters=warm_iters,
+            blade_points=blade_points,
+            lr=lr,
+            collision_weight=collision_weight,
+        )
         if workers < 1 or (batch is not None and batch < 1) or max_failures < 0:
             raise ConfigError("--workers and --batch must be at least 1, --max-failures at least 0")
         settings = stage.RunSettings(executor, workers, ray_address, max_failures, batch or default_batch)
