@@ -75,11 +75,25 @@ def polygon_distance(points: torch.Tensor, contour: np.ndarray) -> torch.Tensor:
 ORIGINAL_SDF_UNIT = 0.15
 
 
+@functools.lru_cache(maxsize=64)
+def _prepared_polygon(contour_bytes: bytes) -> shapely.Polygon:
+    polygon = shapely.Polygon(np.frombuffer(contour_bytes, np.float64).reshape(-1, 2))
+    shapely.prepare(polygon)
+    return polygon
+
+
 def collision_loss(
     poses: torch.Tensor, contour: np.ndarray, scene: SceneConfig, n_points: int = 5, power: int = 4
 ) -> torch.Tensor:
-    """L_col = (1/T) Σ_i Σ_k [(margin − φ(q_ik))⁺ / 0.15]^k over blade points q_ik of poses 1..T."""
+    """L_col = (1/T) Σ_i Σ_k [(margin − φ(q_ik))⁺ / 0.15]^k over blade points q_ik of poses 1..T.
+
+    Only points within the margin of the core (inside it included) add to the sum or its
+    gradient, so only they are measured: a prepared-polygon `dwithin` picks them (~0.2 ms)."""
     points = kinematics.blade_points(poses[1:], n_points, scene.blade_height).reshape(-1, 2)
+    polygon = _prepared_polygon(np.ascontiguousarray(contour, np.float64).tobytes())
+    xy = points.detach().cpu().numpy()
+    near = shapely.dwithin(polygon, shapely.points(xy), scene.collision_margin)
+    points = points[torch.as_tensor(near, device=points.device)]
     phi = polygon_distance(points, contour)
     penetration = torch.relu(scene.collision_margin - phi) / ORIGINAL_SDF_UNIT
     return penetration.pow(power).sum() / (poses.shape[0] - 1)
