@@ -248,6 +248,8 @@ def test_bad_inputs(cli, tmp_path: Path) -> None:
     one_line_error(cli("optimize-demos", "--cores", "cores@v5", "--data-dir", data), "no such version")
     one_line_error(cli("optimize-demos", "--workers", "0", "--data-dir", data), "--workers")
     one_line_error(cli("optimize-demos", "--lr", "-1", "--data-dir", data), "lr")
+    one_line_error(cli("optimize-demos", "--warm-iters", "-1", "--data-dir", data), "warm_iters")
+    one_line_error(cli("optimize-demos", "--blade-points", "1", "--data-dir", data), "blade points")
 
 
 def test_unreachable_ray_cluster_fails_fast(cli, two_core_store: Store) -> None:

@@ -11,9 +11,9 @@ coefficient, twin critics, Polyak-averaged targets) and skips what it throws awa
 - Polyak averaging is one `torch._foreach_lerp_` over the critic's parameters;
 - Adam is the fused CPU kernel and the networks and replay batches are channels-last;
 - the losses reach the logger once per `train` call, not as a float per step.
-Measured on one AVX2 thread (`python benchmarks/sac_step.py`), a step costs ~0.65× SB3's. The
-random draws happen in SB3's order, so from the same state both make the same updates to float
-rounding (`tests/test_rl.py`).
+Measured on one AVX2 thread (`python benchmarks/sac_step.py`, batch 64), a step costs 0.76× SB3's
+(docs/benchmarks.md, session 12). The random draws happen in SB3's order, so from the same state
+both make the same updates to float rounding (`tests/test_lean_sac.py`).
 """
 
 from __future__ import annotations
