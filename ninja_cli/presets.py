@@ -95,14 +95,15 @@ def augment(preset: Preset, adaptive: bool) -> AugmentConfig:
 
 
 def estimator(preset: Preset) -> EstimatorSettings:
-    """Epochs × steps × batch per preset; quick: ~10 minutes on 2 AVX2-only cores in float32, ~3
-    where bf16 units pay."""
+    """Epochs × steps × batch per preset. quick: half the original's width (8 … 64 channels at
+    64 px, 0.13 M parameters: a step costs 0.13 against 0.46 s, batch 32, one AVX2 thread) at
+    Adam 3e-3 falling to 0 on a cosine, 20 epochs: ~6 minutes on one AVX2-only core in float32."""
     from ninja_cli.learning.nets.training import TrainConfig
     from ninja_cli.learning.settings import EstimatorSettings
 
     if preset is Preset.tiny:
         return EstimatorSettings(
-            TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8),
+            TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8, lr_schedule="cosine"),
             extra_cores=4,
             shapes="broad",
             core_weight=2.0,
@@ -115,25 +116,31 @@ def estimator(preset: Preset) -> EstimatorSettings:
         # alone under-covered and Greedy collided (docs/benchmarks.md, session 8). Rolled-out
         # contacts: on them eval IoU@5 0.876 → 0.925 and under-cover halved (2.86 → 1.44 mm), so
         # Greedy completes 0.94 / 0.84 → 1.00 / 0.94 (tip rule), Non-adaptive 0.38 → 0.48 in
-        # distribution, RoboNinja unchanged; OOD IoU@5 on contour points 0.740 → 0.721 (session 9)
+        # distribution, RoboNinja unchanged; OOD IoU@5 on contour points 0.740 → 0.721 (session 9).
+        # Half width at the paper's 1e-4 underfit (eval IoU@5 0.808); at 3e-3 on a cosine, 20
+        # epochs: eval 0.933 → 0.941, OOD 0.721 → 0.752, front error 7.8 → 6.4 mm, in 375 s
+        # against 806 (session 13)
         return EstimatorSettings(
-            TrainConfig(epochs=14, steps_per_epoch=100, batch_size=32),
+            TrainConfig(epochs=20, steps_per_epoch=100, batch_size=32, lr=3e-3, lr_schedule="cosine"),
             extra_cores=1000,
             shapes="broad",
             core_weight=2.0,
             contacts="rollout",
+            base_width=8,
+            max_width=128,
         )
     return EstimatorSettings(TrainConfig(epochs=200, steps_per_epoch=100, batch_size=32), extra_cores=0)
 
 
 def policy(preset: Preset) -> PolicySettings:
-    """quick trains 1 000 steps of 128 (128 k samples) where the paper ran 1 000 epochs of 18 k
+    """quick trains 500 steps of 128 (64 k samples) where the paper ran 1 000 epochs of 18 k
     samples; at the paper's lr 1e-4 that is far from converged (measured: collision-free 0.875 at
     τ = 0.005 on the eval cores, 1.0 at 5e-4), so quick uses 5e-4. quick's encoder is half the
     original's width (8 … 128 channels, 0.95 M parameters against 2.4 M): a training step costs
     a third (0.26 against 0.81 s, batch 128, one AVX2 thread), and RoboNinja's closed loop cuts
     the same (geometric env, tip rule, 50 + 50 cores: 0.829 / 0.828 against 0.821 / 0.827, all
-    complete; docs/benchmarks.md, session 11). Twice the steps at that width did not cut more."""
+    complete; docs/benchmarks.md, session 11). Twice the steps at that width did not cut more, and
+    half of them (5 epochs) cut as much: 0.880 / 0.864 against 0.874 / 0.862 (session 13)."""
     from ninja_cli.learning.nets.training import TrainConfig
     from ninja_cli.learning.settings import PolicySettings
 
@@ -141,7 +148,7 @@ def policy(preset: Preset) -> PolicySettings:
         return PolicySettings(TrainConfig(epochs=2, steps_per_epoch=3, batch_size=8))
     if preset is Preset.quick:
         return PolicySettings(
-            TrainConfig(epochs=10, steps_per_epoch=100, batch_size=128, lr=5e-4), base_width=8, max_width=128
+            TrainConfig(epochs=5, steps_per_epoch=100, batch_size=128, lr=5e-4), base_width=8, max_width=128
         )
     return PolicySettings(TrainConfig(epochs=100, steps_per_epoch=1000, batch_size=32))
 

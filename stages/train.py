@@ -12,10 +12,11 @@ The stages form two chains that meet only at the end: the estimator needs nothin
 cores, and the RL baseline nothing but the cores and the estimator. With `--workers` ≥ 2 on
 the CPU the estimator → RL chain runs in its own process on one core (one torch thread: SAC
 is serial anyway, `train_rl.CPU_THREADS`) while this process optimizes the demos on the other
-workers, then trains the non-adaptive and the adaptive policy on one thread each; the adaptive
-one waits for the RL baseline only to commit. Run one after another, the second core idled
-through the RL stage and most of the estimator's (a second torch thread gains little on these
-networks, docs/benchmarks.md).
+workers. The two supervised policies then go to whichever process is free first, one torch
+thread each (`_take_policies`): this one after the demos, the other after the RL baseline. The
+adaptive one waits for the RL and non-adaptive policies only to commit. Run one after another,
+the second core idled through the RL stage and most of the estimator's (a second torch thread
+gains little on these networks, docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from ninja_cli.config import Precision, Preset
 from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.datasets.models import check_same_resolution, image_of
+from ninja_cli.errors import NinjaError
 from stages import Progress, augment_tolerance, optimize_demos, train_estimator, train_policy, train_rl
 
 
@@ -126,11 +128,36 @@ def estimator_chain(
     tensorboard: Path | None,
     progress,
     threads: int | None = None,
+    done=None,
 ) -> tuple[StageRow, StageRow]:
     """train-estimator (or the given one) → the RL baseline on it: the chain that needs no demos,
-    so it can run in its own process beside them. `progress.put(message)` reports."""
+    so it can run in its own process beside them. `progress.put(message)` reports; `done["rl"]`
+    (a shared dict) says whether the chain committed (`_take_policies`)."""
     if threads is not None:
         torch.set_num_threads(threads)
+    try:
+        rows = _estimator_chain(
+            root, cores_ref, estimator_ref, preset, precision, device, tensorboard, progress
+        )
+    except BaseException:
+        if done is not None:
+            done["rl"] = False
+        raise
+    if done is not None:
+        done["rl"] = True
+    return rows
+
+
+def _estimator_chain(
+    root: str,
+    cores_ref: str,
+    estimator_ref: str | None,
+    preset: Preset,
+    precision: Precision,
+    device: str,
+    tensorboard: Path | None,
+    progress,
+) -> tuple[StageRow, StageRow]:
     store = _store(root)
     if estimator_ref is not None:
         given = store.open(estimator_ref, expect_kind="estimator")
@@ -191,6 +218,41 @@ def _demos_chain(
             )
         )
     return rows, data_refs
+
+
+WAIT_POLL_S = 1.0
+
+
+def _wait_committed(done, kinds: tuple[str, ...]) -> None:
+    """Block until every job in `kinds` has ended; an error if one failed, so the adaptive
+    policy (`policy@latest`) is never committed before a policy that a rerun would still train."""
+    while not all(k in done for k in kinds):
+        time.sleep(WAIT_POLL_S)
+    failed = [k for k in kinds if not done[k]]
+    if failed:
+        raise NinjaError(f"the {', '.join(failed)} policy failed, so the adaptive one is not committed")
+
+
+def _take_policies(jobs, done, job: dict, progress, threads: int) -> list[StageRow]:
+    """Train the supervised policies taken from `jobs` (`(kind, data_ref)`, until a None) on
+    `threads` torch threads. Both processes run this, so a policy starts on whichever core is
+    free first; the adaptive one commits only after the RL and non-adaptive ones did."""
+    torch.set_num_threads(threads)
+    rows = []
+    while (task := jobs.get()) is not None:
+        kind, data_ref = task
+        last = (lambda: _wait_committed(done, ("rl", "non_adaptive"))) if kind == "adaptive" else None
+        try:
+            rows.append(
+                policy_job(
+                    kind, **job, estimator_ref=None, data_ref=data_ref, progress=progress, before_commit=last
+                )
+            )
+        except BaseException:
+            done[kind] = False
+            raise
+        done[kind] = True
+    return rows
 
 
 class _Calls:
@@ -280,23 +342,38 @@ def run(
         threads = torch.get_num_threads()
         with spawn_manager() as manager, spawn_pool(1) as pool:
             relay = _Relay(manager.Queue(), on_step)
+            jobs, done = manager.Queue(), manager.dict()
             chain = pool.apply_async(
-                estimator_chain, kwds={**estimator_job, "progress": relay.queue, "threads": 1}
+                estimator_chain, kwds={**estimator_job, "progress": relay.queue, "threads": 1, "done": done}
             )
+            theirs = pool.apply_async(_take_policies, (jobs, done, job, relay.queue, POLICY_THREADS))
             try:
-                demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demos_here, on_step)
-                if chain.ready() and not chain.successful():
-                    chain.get()  # the other chain failed: its error now, not after another policy
-                torch.set_num_threads(POLICY_THREADS)
-                non_adaptive = supervised("non_adaptive", data_refs)
-                stage_progress("train-policy adaptive ‖ rl", 2)
-                adaptive = supervised("adaptive", data_refs, before_commit=chain.wait)  # commits last
+                try:
+                    demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demos_here, on_step)
+                    if chain.ready() and not chain.successful():
+                        chain.get()  # the other chain failed: its error now, not after the policies
+                    for kind in ("non_adaptive", "adaptive"):  # the adaptive waits for the other
+                        jobs.put((kind, data_refs[kind]))
+                finally:  # each process's policy loop stops at a None, whatever happened
+                    jobs.put(None)
+                    jobs.put(None)
+                stage_progress("train-policy non_adaptive, adaptive ‖ rl", 2)
+                try:
+                    ours = _take_policies(jobs, done, job, _Calls(on_step), POLICY_THREADS)
+                except BaseException:
+                    for other in (chain, theirs):  # the first cause, not the adaptive one's refusal
+                        if other.ready() and not other.successful():
+                            other.get()
+                    raise
                 est_row, rl_row = chain.get()
+                policies = {row.stage: row for row in ours + theirs.get()}
             finally:
                 torch.set_num_threads(threads)
                 relay.close()
             pool.close()
             pool.join()
+        non_adaptive = policies["train-policy non_adaptive"]
+        adaptive = policies["train-policy adaptive"]
     else:
         stage_progress("optimize-demos → train-policy non_adaptive", 0)
         demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demo_settings, on_step)

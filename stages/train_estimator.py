@@ -201,7 +201,9 @@ def run(
     cores = CoreSet(cores_ds)
     cores.train_indices()  # a user error, before any work, for sets without one
     image: ImageConfig = cores.image
-    net_config = UNetConfig(resolution=image.resolution)
+    net_config = UNetConfig(
+        resolution=image.resolution, base_width=settings.base_width, max_width=settings.max_width
+    )
     params = {
         "training": asdict(settings.train),
         "extra_cores": settings.extra_cores,

@@ -22,6 +22,7 @@ from ninja_cli import presets
 from ninja_cli.config import ImageConfig, Preset, SceneConfig
 from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.models import load_network, read_export
+from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.polygon import validate_core
 from ninja_cli.geometry.shapes import BROAD_FAMILY, OOD_CATEGORIES
 from ninja_cli.learning import estimation, policy_learning
@@ -31,7 +32,7 @@ from ninja_cli.learning.nets.unet import UNet, UNetConfig
 from ninja_cli.learning.settings import EstimatorSettings
 from ninja_cli.store import Store
 from ninja_cli.store.runs import RUNS_DIR
-from stages import gen_cores, train_estimator
+from stages import gen_cores, train, train_estimator
 from tests.test_cli import one_line_error
 
 CPU = torch.device("cpu")
@@ -380,3 +381,24 @@ def test_the_broad_family_is_valid_new_and_never_an_ood_generator(tiny_store: St
     assert set(BROAD_FAMILY).isdisjoint(OOD_CATEGORIES)
     with pytest.raises(ValueError, match="shapes"):
         EstimatorSettings(TrainConfig(), shapes="ellipse")
+
+
+def test_the_adaptive_policy_is_not_committed_after_a_failed_one() -> None:
+    """`roboninja train --workers 2` commits the adaptive policy (`policy@latest`) only once the
+    RL and non-adaptive jobs have ended well: a failed one would be retrained by a rerun and
+    become `policy@latest` instead."""
+    train._wait_committed({"rl": True, "non_adaptive": True}, ("rl", "non_adaptive"))
+    with pytest.raises(NinjaError, match="non_adaptive policy failed"):
+        train._wait_committed({"rl": True, "non_adaptive": False}, ("rl", "non_adaptive"))
+
+
+def test_the_cosine_schedule_falls_from_lr_to_zero_by_the_step_alone() -> None:
+    """A function of the global step, so a resumed training (the tiny estimator is cosine:
+    `test_killed_training_resumes_to_the_same_weights`) continues the same schedule."""
+    config = TrainConfig(epochs=4, steps_per_epoch=5, lr=1e-3, lr_schedule="cosine")
+    assert config.lr_at(0) == pytest.approx(1e-3)
+    assert config.lr_at(10) == pytest.approx(5e-4)
+    assert config.lr_at(19) < 1e-5
+    assert TrainConfig(lr=2e-4).lr_at(17) == 2e-4
+    with pytest.raises(ValueError, match="lr schedule"):
+        TrainConfig(lr_schedule="step")

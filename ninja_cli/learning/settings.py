@@ -19,8 +19,14 @@ class EstimatorSettings:
     shapes: str = "spline3"  # the extra cores' family: SHAPE_FAMILIES
     core_weight: float = 1.0  # BCE weight of core pixels (`estimation.bce_loss`)
     contacts: str = "contour"  # where samples' points come from: CONTACT_SOURCES
+    base_width: int = 16  # the U-Net's channels: base, doubling per level up to max_width
+    max_width: int = 256  # (16 and 256: the original's network)
 
     def __post_init__(self) -> None:
+        if not 1 <= self.base_width <= self.max_width <= 1024:
+            raise ValueError(
+                f"estimator widths must be 1 ≤ base ≤ max ≤ 1024, got {self.base_width}, {self.max_width}"
+            )
         if not 0.1 <= self.core_weight <= 10.0:
             raise ValueError(f"core weight must be in [0.1, 10], got {self.core_weight}")
         if not 0 <= self.extra_cores <= 100_000:

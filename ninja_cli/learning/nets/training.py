@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import time
 from collections.abc import Callable
@@ -31,6 +32,9 @@ LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 EpochCallback = Callable[[int, int, dict[str, float]], None]  # (epoch done, epochs, last losses)
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     epochs: int = 20
@@ -38,6 +42,7 @@ class TrainConfig:
     batch_size: int = 32
     lr: float = 1e-4  # the paper's Adam
     weight_decay: float = 1e-6
+    lr_schedule: str = "constant"  # or "cosine": lr → 0 over all steps (LR_SCHEDULES)
     seed: int = 0
     precision: str = Precision.auto.value  # fp32, bf16 (autocast; the loss stays float32) or auto
     channels_last: bool = True
@@ -49,6 +54,18 @@ class TrainConfig:
             raise ValueError("epochs and steps per epoch must be ≥ 1 and the batch ≥ 2 (batch norm)")
         if not 0 < self.lr <= 1 or self.weight_decay < 0:
             raise ValueError(f"lr must be in (0, 1] and weight decay ≥ 0, got {self.lr}, {self.weight_decay}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"lr schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}"
+            )
+
+    def lr_at(self, step: int) -> float:
+        """The learning rate of global step `step` (0-based): a function of the step alone, so a
+        resumed training continues the same schedule."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        total = self.epochs * self.steps_per_epoch
+        return 0.5 * self.lr * (1.0 + math.cos(math.pi * step / total))
 
 
 def resolve_device(name: str) -> torch.device:
@@ -176,6 +193,9 @@ def fit(
             x, y = make_batch(generator, config.batch_size)
             inputs = to_device(x, device, memory)
             y = y.to(device, non_blocking=True)
+            if config.lr_schedule != "constant":
+                for group in optim.param_groups:
+                    group["lr"] = config.lr_at(epoch * config.steps_per_epoch + step)
             with autocast(device, bf16):
                 prediction = net(*inputs)
             loss = loss_fn(prediction.float(), y)

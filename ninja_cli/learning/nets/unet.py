@@ -2,8 +2,9 @@
 
 The original's "11-layer" U-Net (input block, 5 down, 5 up at 256 px, widths 16 … 256) is
 the `paper` shape. The depth follows the resolution so the bottleneck stays 8 pixels wide,
-which keeps the receptive field covering the whole block: 64 px (the quick preset) uses 3
-down and 3 up blocks (widths 16, 32, 64, 128), ~0.47 M parameters.
+which keeps the receptive field covering the whole block: 64 px uses 3 down and 3 up blocks
+(widths 16, 32, 64, 128, ~0.5 M parameters); the quick preset halves the widths
+(`presets.estimator`).
 """
 
 from __future__ import annotations
