@@ -21,9 +21,10 @@ gains little on these networks, docs/benchmarks.md).
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -118,6 +119,20 @@ def policy_job(
     return StageRow(f"train-policy {name}", pol.ref, pol.reused, pol.seconds, "collision-free τ=0.005", free)
 
 
+@contextlib.contextmanager
+def _recorded(done, key: str) -> Iterator[None]:
+    """Record in the shared dict `done` (if any) whether the block ended well, for the jobs
+    that wait on it (`_wait_committed`)."""
+    try:
+        yield
+    except BaseException:
+        if done is not None:
+            done[key] = False
+        raise
+    if done is not None:
+        done[key] = True
+
+
 def estimator_chain(
     root: str,
     cores_ref: str,
@@ -135,44 +150,24 @@ def estimator_chain(
     (a shared dict) says whether the chain committed (`_take_policies`)."""
     if threads is not None:
         torch.set_num_threads(threads)
-    try:
-        rows = _estimator_chain(
-            root, cores_ref, estimator_ref, preset, precision, device, tensorboard, progress
+    with _recorded(done, "rl"):
+        store = _store(root)
+        if estimator_ref is not None:
+            given = store.open(estimator_ref, expect_kind="estimator")
+            est = train_estimator.EstimatorSummary(given.ref, 0.0, True, given.attrs["metrics"])
+        else:
+            est = train_estimator.run(
+                store,
+                cores_ref,
+                train_estimator.with_overrides(presets.estimator(preset), None, None, precision),
+                device=torch.device(device),
+                tensorboard=tensorboard,
+                on_step=lambda *message: progress.put(message),
+            )
+        rl = policy_job(
+            "rl", root, cores_ref, est.ref, None, preset, precision, device, tensorboard, progress
         )
-    except BaseException:
-        if done is not None:
-            done["rl"] = False
-        raise
-    if done is not None:
-        done["rl"] = True
-    return rows
-
-
-def _estimator_chain(
-    root: str,
-    cores_ref: str,
-    estimator_ref: str | None,
-    preset: Preset,
-    precision: Precision,
-    device: str,
-    tensorboard: Path | None,
-    progress,
-) -> tuple[StageRow, StageRow]:
-    store = _store(root)
-    if estimator_ref is not None:
-        given = store.open(estimator_ref, expect_kind="estimator")
-        est = train_estimator.EstimatorSummary(given.ref, 0.0, True, given.attrs["metrics"])
-    else:
-        est = train_estimator.run(
-            store,
-            cores_ref,
-            train_estimator.with_overrides(presets.estimator(preset), None, None, precision),
-            device=torch.device(device),
-            tensorboard=tensorboard,
-            on_step=lambda *message: progress.put(message),
-        )
-    rl = policy_job("rl", root, cores_ref, est.ref, None, preset, precision, device, tensorboard, progress)
-    return _estimator_row(est), rl
+        return _estimator_row(est), rl
 
 
 def _demos_chain(
@@ -242,16 +237,12 @@ def _take_policies(jobs, done, job: dict, progress, threads: int) -> list[StageR
     while (task := jobs.get()) is not None:
         kind, data_ref = task
         last = (lambda: _wait_committed(done, ("rl", "non_adaptive"))) if kind == "adaptive" else None
-        try:
+        with _recorded(done, kind):
             rows.append(
                 policy_job(
                     kind, **job, estimator_ref=None, data_ref=data_ref, progress=progress, before_commit=last
                 )
             )
-        except BaseException:
-            done[kind] = False
-            raise
-        done[kind] = True
     return rows
 
 
