@@ -30,6 +30,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 RAY = str(Path(sys.executable).with_name("ray"))
+# An idle node leaves on SIGINT in ~0.4-1.4 s; one that a test's driver or crashed tasks kept
+# busy did not leave in 30 s either (the suite's teardowns waited 30 s a node), so after this
+# grace the node is killed, as it was after 30 s before.
+STOP_GRACE_S = 10.0
 
 _COUNT_NODES = """
 import json, sys, time, ray
@@ -180,7 +184,7 @@ class LoopbackCluster:
         for node in nodes:
             _signal_group(node.pid, signal.SIGINT)  # `ray start --block` stops its processes on SIGINT
             with contextlib.suppress(subprocess.TimeoutExpired):
-                node.wait(30)
+                node.wait(STOP_GRACE_S)
             _signal_group(node.pid, signal.SIGKILL)  # whatever of the node outlived it
             node.wait()
         for pid, _, _, title in _processes():  # still there, still a Ray worker: not a reused pid
