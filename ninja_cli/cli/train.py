@@ -32,7 +32,7 @@ def train(
         typer.Option(
             help="Cores to use. With 2 or more on the CPU, the estimator and then the RL baseline"
             " train on one core while optimize-demos runs on the others (Ray tasks with --executor"
-            " ray), which then train the non-adaptive and adaptive policies."
+            " ray); the non-adaptive and adaptive policies then train on whichever core is free first."
         ),
     ] = 1,
     executor: Annotated[
