@@ -24,7 +24,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, MutableMapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -120,7 +120,7 @@ def policy_job(
 
 
 @contextlib.contextmanager
-def _recorded(done, key: str) -> Iterator[None]:
+def _recorded(done: MutableMapping[str, bool] | None, key: str) -> Iterator[None]:
     """Record in the shared dict `done` (if any) whether the block ended well, for the jobs
     that wait on it (`_wait_committed`)."""
     try:
@@ -143,7 +143,7 @@ def estimator_chain(
     tensorboard: Path | None,
     progress,
     threads: int | None = None,
-    done=None,
+    done: MutableMapping[str, bool] | None = None,
 ) -> tuple[StageRow, StageRow]:
     """train-estimator (or the given one) → the RL baseline on it: the chain that needs no demos,
     so it can run in its own process beside them. `progress.put(message)` reports; `done["rl"]`
@@ -218,7 +218,7 @@ def _demos_chain(
 WAIT_POLL_S = 1.0
 
 
-def _wait_committed(done, kinds: tuple[str, ...]) -> None:
+def _wait_committed(done: Mapping[str, bool], kinds: tuple[str, ...]) -> None:
     """Block until every job in `kinds` has ended; an error if one failed, so the adaptive
     policy (`policy@latest`) is never committed before a policy that a rerun would still train."""
     while not all(k in done for k in kinds):
@@ -228,7 +228,9 @@ def _wait_committed(done, kinds: tuple[str, ...]) -> None:
         raise NinjaError(f"the {', '.join(failed)} policy failed, so the adaptive one is not committed")
 
 
-def _take_policies(jobs, done, job: dict, progress, threads: int) -> list[StageRow]:
+def _take_policies(
+    jobs, done: MutableMapping[str, bool], job: dict, progress, threads: int
+) -> list[StageRow]:
     """Train the supervised policies taken from `jobs` (`(kind, data_ref)`, until a None) on
     `threads` torch threads. Both processes run this, so a policy starts on whichever core is
     free first; the adaptive one commits only after the RL and non-adaptive ones did."""
