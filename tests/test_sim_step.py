@@ -63,6 +63,28 @@ def test_an_idle_scene_costs_no_energy(sim: CuttingSim) -> None:
     assert abs(idle) < 1e-3 * moving
 
 
+def test_a_frozen_scene_keeps_its_state_and_the_others_do_not_change(sim: CuttingSim) -> None:
+    poses = np.stack([cut_poses(6), cut_poses(6, twist=0.05)])
+    sim.load([CORE, None])
+    sim.reset_state(poses[:, 0])
+    both = np.stack([sim.step(poses[:, s + 1]) for s in range(6)], axis=1)
+    moving_alone = sim.positions()[0]
+    sim.reset_state(poses[:, 0])
+    frozen = []
+    for s in range(6):
+        energy = sim.step(poses[:, s + 1], active=np.array([True, s < 3]))
+        frozen.append(energy)
+        if s == 2:
+            at_freeze = sim.positions()[1]
+    frozen = np.stack(frozen, axis=1)
+    assert np.array_equal(frozen[0], both[0])  # scene 0 cut the same to the bit
+    assert np.array_equal(sim.positions()[0], moving_alone)
+    assert np.array_equal(frozen[1, :3], both[1, :3]) and np.all(frozen[1, 3:] == 0)
+    assert np.array_equal(sim.positions()[1], at_freeze)  # not one substep of settling
+    with pytest.raises(NinjaError, match="active"):
+        sim.step(poses[:, 1], active=np.array([True]))
+
+
 def test_stepping_needs_a_fresh_state_after_a_rollout(sim: CuttingSim) -> None:
     sim.load([None])
     sim.rollout(cut_poses(2)[None])

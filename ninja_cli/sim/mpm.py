@@ -94,6 +94,13 @@ def _make_class(ti: Any) -> type:
             self.knife = ti.Vector.field(3, real, (self.batch, self.n_substeps_cap), needs_grad=g)
             self.work = ti.field(real, (self.batch, config.max_actions), needs_grad=g)
             self.prm = ti.field(real, N_PARAMS)
+            # 1: the scene is simulated; 0: frozen, its particles carried over unchanged and its
+            # grid skipped (a finished closed-loop episode, an unused batch slot). Forward only.
+            self.active = ti.field(ti.i32, self.batch)
+            self.active.fill(1)
+            self.scene_start = ti.field(
+                ti.i32, self.batch + 1
+            )  # scene b's particles: [start[b], start[b + 1])
             self._set_params()
 
         def _set_params(self) -> None:
@@ -349,29 +356,49 @@ def _make_class(ti: Any) -> type:
         def substep_fused(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32, store: ti.template()):
             """A whole substep in one launch. With `store` it also keeps the intermediates that
             the backward kernels read (the recompute pass); without, it only advances
-            the state (rollouts, and the gradient's forward pass up to its last chunk)."""
+            the state (rollouts, and the gradient's forward pass up to its last chunk).
+            Frozen scenes (`active`) cost a copy per particle: each scene has its own grid, so
+            the others' values do not change by a bit."""
             ti.loop_config(serialize=self.serial)
-            for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
-                self.grid_m[f, J] = 0.0
-                self.grid_mv[f, J] = ti.Vector.zero(self.real, self.dim)
+            for b in range(self.batch):
+                if self.active[b]:
+                    for node in ti.grouped(ti.ndrange(*self.grid_shape)):
+                        self.grid_m[f, b, node] = 0.0
+                        self.grid_mv[f, b, node] = ti.Vector.zero(self.real, self.dim)
             ti.loop_config(serialize=self.serial)
-            for p in range(n):
-                eye = ti.Matrix.identity(self.real, self.dim)
-                F_tmp = (eye + self.prm[P_DT] * self.C[f, p]) @ self.F[f, p]
-                U, S, V = ti.svd(F_tmp, self.real)
-                sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
-                if ti.static(store):
-                    self.F_tmp[f, p] = F_tmp
-                    self.U[f, p] = U
-                    self.sig[f, p] = sig
-                    self.V[f, p] = V
-                self.p2g_particle(f, p, F_tmp, U, sig, V, False)
+            for b in range(self.batch):
+                nf = (f + 1) % self.frames
+                for p in range(self.scene_start[b], self.scene_start[b + 1]):
+                    if self.active[b]:
+                        eye = ti.Matrix.identity(self.real, self.dim)
+                        F_tmp = (eye + self.prm[P_DT] * self.C[f, p]) @ self.F[f, p]
+                        U, S, V = ti.svd(F_tmp, self.real)
+                        sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
+                        if ti.static(store):
+                            self.F_tmp[f, p] = F_tmp
+                            self.U[f, p] = U
+                            self.sig[f, p] = sig
+                            self.V[f, p] = V
+                        self.p2g_particle(f, p, F_tmp, U, sig, V, False)
+                    else:
+                        self.F[nf, p] = self.F[f, p]
             ti.loop_config(serialize=self.serial)
-            for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
-                self.grid_node(f, g, s, J)
+            for b in range(self.batch):
+                if self.active[b]:
+                    for node in ti.grouped(ti.ndrange(*self.grid_shape)):
+                        self.grid_node(
+                            f, g, s, ti.Vector([b] + [node[d] for d in ti.static(range(self.dim))])
+                        )
             ti.loop_config(serialize=self.serial)
-            for p in range(n):
-                self.g2p_particle(f, p)
+            for b in range(self.batch):
+                nf = (f + 1) % self.frames
+                for p in range(self.scene_start[b], self.scene_start[b + 1]):
+                    if self.active[b]:
+                        self.g2p_particle(f, p)
+                    else:
+                        self.x[nf, p] = self.x[f, p]
+                        self.v[nf, p] = self.v[f, p]
+                        self.C[nf, p] = self.C[f, p]
 
         # ---- state transfer ----------------------------------------------------------------
         @ti.kernel

@@ -56,6 +56,7 @@ class CuttingSim:
         self.knife_poses = np.zeros((0, 3))  # the stepped knives' current poses (n_scenes, 3)
         self._frame: int | None = None  # the stepped state's frame; None: no stepped state
         self.last_timing: dict[str, float] = {}  # phases of the last energy_and_grad call
+        self._active = np.ones(config.batch, np.int32)  # the kernel's `active` flags, mirrored
 
     @property
     def depth(self) -> float:
@@ -103,6 +104,9 @@ class CuttingSim:
         scene_of = np.zeros(self.mpm.n_cap, dtype=np.int32)
         scene_of[:n] = np.repeat(np.arange(len(parts)), np.diff(self.offsets))
         self.mpm.scene_of.from_numpy(scene_of)
+        start = np.full(self.config.batch + 1, n, np.int32)
+        start[: len(self.offsets)] = self.offsets
+        self.mpm.scene_start.from_numpy(start)
         sdf = np.ones((self.config.batch, *self.config.grid_shape), dtype)
         normal = np.zeros((*sdf.shape, dim), dtype)
         for b, contour in enumerate(contours):
@@ -127,19 +131,25 @@ class CuttingSim:
         if poses.shape != (self.n_scenes, 3) or not np.all(np.isfinite(poses)):
             raise NinjaError(f"poses must be finite, shaped ({self.n_scenes}, 3), got {poses.shape}")
 
-    def step(self, poses: np.ndarray) -> np.ndarray:
+    def step(self, poses: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         """Move every knife linearly from its current pose to `poses` (n_scenes, 3) over one
         action step and return each scene's energy (n_scenes,), as `rollout` would.
 
         Only this move's substep poses are in the knife field and its work in slot 0, so the
-        number of steps is not bounded by `max_actions`. A finished scene is given its
-        current pose: its knife idles while its material keeps evolving.
+        number of steps is not bounded by `max_actions`. Scenes where `active` (n_scenes,) is
+        False are frozen: not simulated, their state kept and their energy 0, so a finished
+        episode neither costs time nor goes on settling while the rest of its batch cuts (its
+        final state is the same in any batch). The others' values are unchanged to the bit.
         """
         self._check_alive()
         if self._frame is None:
             raise NinjaError("call reset_state() before stepping: rollouts replace the stepped state")
         poses = np.array(poses, dtype=np.float64)
         self._check_step_poses(poses)
+        live = np.ones(self.n_scenes, bool) if active is None else np.asarray(active, dtype=bool)
+        if live.shape != (self.n_scenes,):
+            raise NinjaError(f"active must be shaped ({self.n_scenes},), got {live.shape}")
+        self._set_active(live)
         n_sub, f, frames = self.config.substeps_per_action, self._frame, self.mpm.frames
         pairs = np.stack([self.knife_poses, poses], axis=1)  # (n_scenes, 2, 3): this move's two poses
         move = np.stack([kinematics.substep_poses(pair, n_sub) for pair in pairs])
@@ -162,6 +172,17 @@ class CuttingSim:
         x = self._read_frame(self._frame)[0]
         self._check_bounds(x)
         return self._split(x)
+
+    def _set_active(self, live: np.ndarray | None) -> None:
+        """Which batch slots the forward kernel simulates: `live` (n_scenes,) and no unused
+        slot; None: every slot, as the rollouts and the gradient pass always do."""
+        flags = np.ones(self.config.batch, np.int32)
+        if live is not None:
+            flags[:] = 0
+            flags[: self.n_scenes] = live
+        if not np.array_equal(flags, self._active):
+            self.mpm.active.from_numpy(flags)
+            self._active = flags
 
     def _set_knife(self, substep_poses: np.ndarray) -> None:
         """substep_poses: (B_active, S, 3); padded with the last pose to the field's capacity."""
@@ -210,6 +231,7 @@ class CuttingSim:
         """
         self._check_alive()
         self._frame = None
+        self._set_active(None)
         n_steps = poses.shape[1] - 1
         self._set_knife(self._substep_poses(poses))
         self.mpm.work.fill(0)
@@ -244,6 +266,7 @@ class CuttingSim:
         """
         self._check_alive()
         self._frame = None
+        self._set_active(None)
         self._set_knife(np.tile(np.array([[[0.0, 10.0, 0.0]]]), (self.n_scenes, 2, 1)))
         self.mpm.work.fill(0)
         self._write_frame0(self._initial_state)
@@ -280,6 +303,7 @@ class CuttingSim:
         if not self.requires_grad:
             raise NinjaError("build the simulator with requires_grad=True to get gradients")
         self._frame = None
+        self._set_active(None)
         m, c = self.mpm, self.config
         n_steps, n_sub = poses.shape[1] - 1, c.substeps_per_action
         sub = self._substep_poses(poses)

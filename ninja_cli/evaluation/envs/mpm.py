@@ -62,7 +62,7 @@ class MpmEnv:
         sim = self._loaded()
         active = np.asarray(active, dtype=bool)
         idle = np.where(active[:, None], np.asarray(targets, dtype=np.float64), sim.knife_poses)
-        energy = sim.step(idle).astype(np.float64)  # first: it checks the targets
+        energy = sim.step(idle, active).astype(np.float64)  # first: it checks the targets
         moves = self.geometric.move(targets, active, check)
         moves.energy = np.where(active, energy, np.nan)
         return moves
