@@ -71,7 +71,9 @@ def optimize(preset: Preset) -> OptimizePreset:
     up with 240 simulator-free iterations (`trajopt.warm_start`) and samples the blade at 11
     points: on 6 train cores the mean cut went 0.869 → 0.936 at a lower energy term, no
     collisions (without the energy proxy 0.945 but 48% more energy; 5 points let the core
-    slip between samples once). paper keeps the paper's 300 simulated iterations."""
+    slip between samples once). After the warm start quick runs 40 simulated iterations: 60
+    cut the same (0.935 against 0.934, no collisions either way) at 1.5× the time. paper keeps
+    the paper's 300 simulated iterations."""
     from ninja_cli.trajopt import TrajOptConfig
 
     def grid(p: Preset) -> SimConfig:
@@ -80,7 +82,7 @@ def optimize(preset: Preset) -> OptimizePreset:
     if preset is Preset.tiny:
         return OptimizePreset(TrajOptConfig(iters=3, warm_iters=5), grid(Preset.tiny), 4, None)
     if preset is Preset.quick:
-        traj = TrajOptConfig(iters=60, warm_iters=240, blade_points=11)
+        traj = TrajOptConfig(iters=40, warm_iters=240, blade_points=11)
         return OptimizePreset(traj, grid(Preset.tiny), 6, grid(Preset.quick))
     return OptimizePreset(TrajOptConfig(iters=300), grid(Preset.paper), 8, None)
 

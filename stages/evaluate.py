@@ -10,6 +10,7 @@ with fewer or more methods, only does what is missing.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +27,7 @@ from ninja_cli.evaluation.envs.geometric import COLLISION_RULES
 from ninja_cli.evaluation.episode_metrics import METRIC_NAMES, summarize
 from ninja_cli.evaluation.factory import (
     METHODS,
+    Models,
     method_payload,
     resolve_models,
 )
@@ -33,7 +35,7 @@ from ninja_cli.evaluation.jobs import default_batch, metrics_of, run_job
 from ninja_cli.geometry.raster import MASK_RULE
 from ninja_cli.learning.nets.precision import Precision, described, resolve
 from ninja_cli.sim.config import SimConfig
-from ninja_cli.store import Store, writer
+from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.commit import DatasetWriter
 from ninja_cli.store.runs import RunDir
 from ninja_cli.store.store import find_matching
@@ -143,6 +145,114 @@ def stored_params(request: EvaluationRequest, sim: SimConfig | None, used: Preci
     }
 
 
+@dataclass
+class _Plan:
+    """What `run` and `run_ahead` share: the cores, models and run area of a request, and its
+    jobs not yet done (one method on a few cores each)."""
+
+    cores_ds: Dataset
+    cores: CoreSet
+    models: Models
+    sim: SimConfig | None
+    used: Precision
+    per_split: dict[str, list[int]]
+    indices: list[int]
+    batch: int
+    run_dir: RunDir
+    jobs: list[dict]
+    resumed: int
+
+    def part_key(self, method: str, core: int) -> str:
+        return part_key(method, self.models, core)
+
+
+def part_key(method: str, models: Models, core: int) -> str:
+    return f"{method}-{models.key(method)}-{core:05d}"
+
+
+def _models(store: Store, request: EvaluationRequest) -> tuple[Dataset, CoreSet, dict, Models]:
+    cores_ds = store.open(request.cores, expect_kind="cores", verify=True)
+    cores = CoreSet(cores_ds)
+    per_split = select_cores(cores, request.splits, request.limit)
+    models = resolve_models(store, request.methods, request.estimator, request.policy, cores.image)
+    return cores_ds, cores, per_split, models
+
+
+def _plan(
+    store: Store,
+    request: EvaluationRequest,
+    settings: RunSettings,
+    opened: tuple[Dataset, CoreSet, dict, Models],
+    used: Precision,
+) -> _Plan:
+    cores_ds, cores, per_split, models = opened
+    env, scene = request.env, cores.scene
+    sim = presets.simulator(request.preset) if env == "mpm" else None
+    identity = {
+        "cores": cores_ds.as_parent(),
+        "estimator": models.estimator.as_parent(),
+        "env": env,
+        "sim": to_params(sim) if sim is not None else None,
+        "loop": to_params(request.loop),
+        "scene": to_params(scene),
+        "precision": used.value,
+        "masks": MASK_RULE,
+        "collision": request.collision,
+    }
+    run_dir = RunDir(store, "evaluate", identity)
+    done = run_dir.done()
+    indices = [i for s in request.splits for i in per_split[s]]
+    batch = settings.batch or default_batch(env, len(indices), settings.workers)
+    context = {
+        "estimator": network_payload(models.estimator),
+        "env": env,
+        "sim": sim,
+        "batch": batch,
+        "loop": request.loop,
+        "scene": scene,
+        # one torch thread per job when jobs run side by side: measured here, a second thread
+        # competing with another process made each policy call 12× slower (165 vs 14 ms); alone, a
+        # job keeps torch's threads (a geometric episode: 0.095 s with 2 threads against 0.132 with 1)
+        "threads": 1 if settings.workers > 1 else 0,
+        "precision": used,
+        "collision": request.collision,
+    }
+    jobs, resumed = [], 0
+    for method in request.methods:
+        pending = [i for i in indices if part_key(method, models, i) not in done]
+        resumed += len(indices) - len(pending)
+        payload = method_payload(method, models) if pending else {}
+        for k in range(0, len(pending), batch):
+            chunk = pending[k : k + batch]
+            jobs.append(
+                context
+                | {
+                    "method": method,
+                    "method_key": models.key(method),
+                    "payload": payload,
+                    "core_indices": chunk,
+                    "contours": [cores.contour(i) for i in chunk],
+                }
+            )
+    return _Plan(cores_ds, cores, models, sim, used, per_split, indices, batch, run_dir, jobs, resumed)
+
+
+def run_ahead(store: Store, request: EvaluationRequest, settings: RunSettings) -> Iterator[tuple[int, int]]:
+    """Run the pending episodes of `request` in this process, one job at a time, and save them
+    in the run area `run` resumes from; yields (episodes done, episodes pending) after each job,
+    so the caller can stop between jobs. `settings` must be those `run` will get: they decide
+    the jobs' batches and torch threads, so these episodes are the ones `run` would make.
+    Nothing is committed."""
+    used = resolve(request.precision, "cpu")
+    plan = _plan(store, request, settings, _models(store, request), used)
+    pending, finished = sum(len(job["core_indices"]) for job in plan.jobs), 0
+    for job in plan.jobs:
+        for arrays, meta in run_job(**job):
+            plan.run_dir.save_part(plan.part_key(job["method"], meta["core_index"]), arrays, meta)
+            finished += 1
+        yield finished, pending
+
+
 def run(
     store: Store,
     request: EvaluationRequest,
@@ -156,18 +266,9 @@ def run(
     however it was scheduled) is reused, not rerun."""
     t0 = time.perf_counter()
     used = resolve(request.precision, "cpu")
-    env, splits, methods, loop, collision = (
-        request.env,
-        request.splits,
-        request.methods,
-        request.loop,
-        request.collision,
-    )
-    cores_ds = store.open(request.cores, expect_kind="cores", verify=True)
-    cores = CoreSet(cores_ds)
-    per_split = select_cores(cores, splits, request.limit)
-    models = resolve_models(store, methods, request.estimator, request.policy, cores.image)
-    scene = cores.scene
+    env, splits, methods, collision = request.env, request.splits, request.methods, request.collision
+    opened = _models(store, request)
+    cores_ds, cores, _, models = opened
     sim = presets.simulator(request.preset) if env == "mpm" else None
     params = stored_params(request, sim, used)
     parents = [cores_ds, models.estimator, *models.policies.values()]
@@ -189,57 +290,9 @@ def run(
             reused=True,
             collision=collision,
         )
-    identity = {
-        "cores": cores_ds.as_parent(),
-        "estimator": models.estimator.as_parent(),
-        "env": env,
-        "sim": to_params(sim) if sim is not None else None,
-        "loop": to_params(loop),
-        "scene": to_params(scene),
-        "precision": used.value,
-        "masks": MASK_RULE,
-        "collision": collision,
-    }
-    run_dir = RunDir(store, "evaluate", identity)
-    done = run_dir.done()
-    indices = [i for s in splits for i in per_split[s]]
-    batch = settings.batch or default_batch(env, len(indices), settings.workers)
-
-    def part_key(method: str, core: int) -> str:
-        return f"{method}-{models.key(method)}-{core:05d}"
-
-    context = {
-        "estimator": network_payload(models.estimator),
-        "env": env,
-        "sim": sim,
-        "batch": batch,
-        "loop": loop,
-        "scene": scene,
-        # one torch thread per job when jobs run side by side: measured here, a second thread
-        # competing with another process made each policy call 12× slower (165 vs 14 ms); alone, a
-        # job keeps torch's threads (a geometric episode: 0.095 s with 2 threads against 0.132 with 1)
-        "threads": 1 if settings.workers > 1 else 0,
-        "precision": used,
-        "collision": collision,
-    }
-    jobs, total, resumed = [], len(methods) * len(indices), 0
-    for method in methods:
-        pending = [i for i in indices if part_key(method, i) not in done]
-        resumed += len(indices) - len(pending)
-        payload = method_payload(method, models) if pending else {}
-        for k in range(0, len(pending), batch):
-            chunk = pending[k : k + batch]
-            jobs.append(
-                context
-                | {
-                    "method": method,
-                    "method_key": models.key(method),
-                    "payload": payload,
-                    "core_indices": chunk,
-                    "contours": [cores.contour(i) for i in chunk],
-                }
-            )
-    finished = resumed
+    plan = _plan(store, request, settings, opened, used)
+    run_dir, indices = plan.run_dir, plan.indices
+    total, finished = len(methods) * len(indices), plan.resumed
     label = f"evaluate ({env})"
     if on_step:
         on_step(label, finished, total)
@@ -251,20 +304,20 @@ def run(
 
     for job, parts in run_jobs(
         run_job,
-        jobs,
+        plan.jobs,
         executor=settings.executor,
         workers=settings.workers,
         ray_address=settings.ray_address,
         on_progress=job_progress,
     ):
         for arrays, meta in parts:
-            run_dir.save_part(part_key(job["method"], meta["core_index"]), arrays, meta)
+            run_dir.save_part(plan.part_key(job["method"], meta["core_index"]), arrays, meta)
         finished += len(parts)
         if on_step:
             on_step(label, finished, total)
-    split_of = {i: s for s in splits for i in per_split[s]}
+    split_of = {i: s for s in splits for i in plan.per_split[s]}
     results = [
-        EpisodeResult(m, i, split_of[i], run_dir.load_part(part_key(m, i))[0])
+        EpisodeResult(m, i, split_of[i], run_dir.load_part(plan.part_key(m, i))[0])
         for m in methods
         for i in indices
     ]
@@ -275,13 +328,13 @@ def run(
         splits=splits,
         methods=methods,
         episodes=len(results),
-        resumed=resumed,
+        resumed=plan.resumed,
         table=table,
         models=models_used,
         collision=collision,
     )
     if commit:
-        run_params = to_params(settings) | {"executor": settings.executor.value, "batch": batch}
+        run_params = to_params(settings) | {"executor": settings.executor.value, "batch": plan.batch}
         with writer(store, "evaluation", stage="evaluate", params=params, parents=parents) as w:
             write_evaluation(w, results, request, table, cores, run_params)
             w.attrs.update(precision=described(used, request.precision, "cpu"))

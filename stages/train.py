@@ -16,7 +16,8 @@ workers. The two supervised policies then go to whichever process is free first,
 thread each (`_take_policies`): this one after the demos, the other after the RL baseline. The
 adaptive one waits for the RL and non-adaptive policies only to commit. Run one after another,
 the second core idled through the RL stage and most of the estimator's (a second torch thread
-gains little on these networks, docs/benchmarks.md).
+gains little on these networks, docs/benchmarks.md). The wait for RL's commit can be filled
+with evaluation episodes (`EvaluateAhead`).
 """
 
 from __future__ import annotations
@@ -38,7 +39,15 @@ from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.datasets.models import check_same_resolution, image_of
 from ninja_cli.errors import NinjaError
-from stages import Progress, augment_tolerance, optimize_demos, train_estimator, train_policy, train_rl
+from stages import (
+    Progress,
+    augment_tolerance,
+    evaluate,
+    optimize_demos,
+    train_estimator,
+    train_policy,
+    train_rl,
+)
 
 
 @dataclass(frozen=True)
@@ -56,6 +65,78 @@ class TrainSummary:
     cores: str
     stages: list[StageRow] = field(default_factory=list)
     seconds: float = 0.0
+    ahead_episodes: int = 0  # evaluation episodes run while waiting for the other chain
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class EvaluateAhead:
+    """`roboninja evaluate --env E --collision R --preset P --workers W`, its other options at
+    their defaults, for each env and rule: while this process would only wait for the other
+    chain to commit, it runs the episodes of the methods whose models are already committed
+    (`evaluate.run_ahead`), and that evaluate then resumes them instead of running them."""
+
+    envs: tuple[str, ...]
+    rules: tuple[str, ...]
+    workers: int
+
+
+SPLITS = ["eval", "ood"]  # `roboninja evaluate`'s default --split
+
+
+class _Ahead:
+    """The idle work of an `EvaluateAhead`: each call runs one evaluation job, if one is ready,
+    and says whether it did. Greedy needs the estimator; the non-adaptive policy and NN (on its
+    demos) the non-adaptive commit; RoboNinja and RL come after the wait this fills."""
+
+    def __init__(
+        self,
+        store,
+        cores_ref: str,
+        preset: Preset,
+        precision: Precision,
+        ahead: EvaluateAhead,
+        done: Mapping[str, bool],
+        on_step: Progress | None,
+    ) -> None:
+        self.store, self.cores_ref, self.preset, self.precision = store, cores_ref, preset, precision
+        self.ahead, self.done, self.on_step = ahead, done, on_step
+        self.jobs: Iterator[None] | None = None
+        self.episodes = 0
+        self.error: str | None = None
+
+    def _jobs(self, methods: list[str]) -> Iterator[None]:
+        settings = evaluate.RunSettings(workers=self.ahead.workers)
+        for env in self.ahead.envs:
+            for rule in self.ahead.rules:
+                request = evaluate.EvaluationRequest(
+                    self.cores_ref,
+                    methods,
+                    SPLITS,
+                    env,
+                    self.preset,
+                    precision=self.precision,
+                    collision=rule,
+                    limit=presets.evaluation_cores(env, self.preset),
+                )
+                before = self.episodes
+                for finished, pending in evaluate.run_ahead(self.store, request, settings):
+                    self.episodes = before + finished
+                    if self.on_step:
+                        self.on_step(f"evaluate ahead ({env}, {rule})", finished, pending)
+                    yield
+
+    def __call__(self) -> bool:
+        if self.error is not None or not self.done.get("estimator"):
+            return False
+        if self.jobs is None:
+            ready = ["non_adaptive", "nn"] if self.done.get("non_adaptive") else []
+            self.jobs = self._jobs(["greedy", *ready])
+        try:
+            return next(self.jobs, False) is None
+        except Exception as e:  # running ahead only saves time: the policies must still commit
+            self.error = f"evaluating ahead stopped: {type(e).__name__}: {e}"
+            return False
 
 
 POLICY_THREADS = 1  # a policy trained beside the other chain gets one core
@@ -164,6 +245,8 @@ def estimator_chain(
                 tensorboard=tensorboard,
                 on_step=lambda *message: progress.put(message),
             )
+        if done is not None:
+            done["estimator"] = True
         rl = policy_job(
             "rl", root, cores_ref, est.ref, None, preset, precision, device, tensorboard, progress
         )
@@ -218,27 +301,37 @@ def _demos_chain(
 WAIT_POLL_S = 1.0
 
 
-def _wait_committed(done: Mapping[str, bool], kinds: tuple[str, ...]) -> None:
+def _wait_committed(
+    done: Mapping[str, bool], kinds: tuple[str, ...], idle: Callable[[], bool] | None = None
+) -> None:
     """Block until every job in `kinds` has ended; an error if one failed, so the adaptive
-    policy (`policy@latest`) is never committed before a policy that a rerun would still train."""
+    policy (`policy@latest`) is never committed before a policy that a rerun would still train.
+    `idle()` is called meanwhile: work that fills the wait, True while it found some."""
     while not all(k in done for k in kinds):
-        time.sleep(WAIT_POLL_S)
+        if idle is None or not idle():
+            time.sleep(WAIT_POLL_S)
     failed = [k for k in kinds if not done[k]]
     if failed:
         raise NinjaError(f"the {', '.join(failed)} policy failed, so the adaptive one is not committed")
 
 
 def _take_policies(
-    jobs, done: MutableMapping[str, bool], job: dict, progress, threads: int
+    jobs,
+    done: MutableMapping[str, bool],
+    job: dict,
+    progress,
+    threads: int,
+    idle: Callable[[], bool] | None = None,
 ) -> list[StageRow]:
     """Train the supervised policies taken from `jobs` (`(kind, data_ref)`, until a None) on
     `threads` torch threads. Both processes run this, so a policy starts on whichever core is
-    free first; the adaptive one commits only after the RL and non-adaptive ones did."""
+    free first; the adaptive one commits only after the RL and non-adaptive ones did, and
+    `idle` (`_Ahead`) fills that wait."""
     torch.set_num_threads(threads)
     rows = []
     while (task := jobs.get()) is not None:
         kind, data_ref = task
-        last = (lambda: _wait_committed(done, ("rl", "non_adaptive"))) if kind == "adaptive" else None
+        last = (lambda: _wait_committed(done, ("rl", "non_adaptive"), idle)) if kind == "adaptive" else None
         with _recorded(done, kind):
             rows.append(
                 policy_job(
@@ -288,10 +381,12 @@ def run(
     precision: Precision = Precision.auto,
     estimator_ref: str | None = None,
     tensorboard: Path | None = None,
+    ahead: EvaluateAhead | None = None,
     on_step: Progress | None = None,
 ) -> TrainSummary:
     """`estimator_ref`: use this estimator instead of training one (it must read the cores'
-    image size, which is also the policies'). `precision`: every network's, trained and used."""
+    image size, which is also the policies'). `precision`: every network's, trained and used.
+    `ahead`: evaluations to run episodes of while waiting (with `--workers` ≥ 2 on the CPU)."""
     t_all = time.perf_counter()
     cores_ds = store.open(cores_ref, expect_kind="cores")
     cores = CoreSet(cores_ds)
@@ -340,6 +435,7 @@ def run(
                 estimator_chain, kwds={**estimator_job, "progress": relay.queue, "threads": 1, "done": done}
             )
             theirs = pool.apply_async(_take_policies, (jobs, done, job, relay.queue, POLICY_THREADS))
+            idle = _Ahead(store, cores_ds.ref, preset, precision, ahead, done, on_step) if ahead else None
             try:
                 try:
                     demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demos_here, on_step)
@@ -352,7 +448,7 @@ def run(
                     jobs.put(None)
                 stage_progress("train-policy non_adaptive, adaptive ‖ rl", 2)
                 try:
-                    ours = _take_policies(jobs, done, job, _Calls(on_step), POLICY_THREADS)
+                    ours = _take_policies(jobs, done, job, _Calls(on_step), POLICY_THREADS, idle)
                 except BaseException:
                     for other in (chain, theirs):  # the first cause, not the adaptive one's refusal
                         if other.ready() and not other.successful():
@@ -367,6 +463,9 @@ def run(
             pool.join()
         non_adaptive = policies["train-policy non_adaptive"]
         adaptive = policies["train-policy adaptive"]
+        if idle is not None:
+            summary.ahead_episodes = idle.episodes
+            summary.notes += [idle.error] if idle.error else []
     else:
         stage_progress("optimize-demos → train-policy non_adaptive", 0)
         demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demo_settings, on_step)

@@ -16,9 +16,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ninja_cli.config import ImageConfig
+from ninja_cli.config import ImageConfig, Precision, Preset
 from ninja_cli.datasets.coreset import spread_first
 from ninja_cli.datasets.models import write_weights
+from ninja_cli.errors import NinjaError
 from ninja_cli.evaluation.closed_loop import OUTCOMES
 from ninja_cli.evaluation.episode_metrics import bootstrap_interval
 from ninja_cli.evaluation.factory import METHODS
@@ -268,3 +269,35 @@ def test_imported_cores_are_evaluated_as_the_custom_split(cli, store: Store, tmp
         store.root,
     )
     assert set(out["table"]) == {"greedy", "nn"} and out["table"]["nn"]["custom"]["episodes"] == 1
+
+
+def test_episodes_run_ahead_are_resumed_to_the_same_table(store: Store, cli, tmp_path: Path) -> None:
+    """What `roboninja train --evaluate-ahead` runs while it waits (`evaluate.run_ahead`, the
+    committed methods only, stopped between jobs) is what the later evaluate would have made:
+    that evaluate resumes it, and its Table I is a fresh evaluation's to the bit."""
+    from stages import evaluate as stage
+    from stages import train as training
+
+    twin = tmp_path / "twin"
+    shutil.copytree(store.root, twin)
+    ahead = training.EvaluateAhead(("mpm",), ("tip",), workers=2)
+    done = {"estimator": True, "non_adaptive": True}
+    idle = training._Ahead(store, "cores@latest", Preset.tiny, Precision.fp32, ahead, done, None)
+    assert idle() and idle.episodes >= 1  # one job: greedy on the first batch of cores
+    assert not store.versions("evaluation")
+    args = ("evaluate", "--preset", "tiny", "--env", "mpm", "--collision", "tip", "--workers", "2")
+    resumed = cli.json(*args, "--precision", "fp32", "--data-dir", store.root)
+    fresh = cli.json(*args, "--precision", "fp32", "--data-dir", twin)
+    assert resumed["resumed"] == idle.episodes and fresh["resumed"] == 0
+    assert resumed["table"] == fresh["table"]
+    assert not training._Ahead(store, "cores@latest", Preset.tiny, Precision.fp32, ahead, {}, None)()
+    with pytest.raises(NinjaError):  # a request run ahead is checked like evaluate's
+        next(
+            stage.run_ahead(
+                store,
+                stage.EvaluationRequest(
+                    "cores@latest", ["greedy"], ["eval"], "mpm", Preset.tiny, estimator="estimator@v99"
+                ),
+                stage.RunSettings(),
+            )
+        )

@@ -118,6 +118,10 @@ def test_train_with_two_workers_runs_the_estimator_chain_beside_the_demos(
             "fp32",
             "--workers",
             "2",
+            "--evaluate-ahead",
+            "geometric",
+            "--evaluate-collision",
+            "tip",
             "--json",
             "--data-dir",
             str(root),
@@ -127,7 +131,8 @@ def test_train_with_two_workers_runs_the_estimator_chain_beside_the_demos(
         timeout=900,
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    rows = {row["stage"]: row for row in json.loads(result.stdout)["stages"]}
+    summary = json.loads(result.stdout)
+    rows = {row["stage"]: row for row in summary["stages"]}
     before = {row["stage"]: row for row in first["stages"]}
     store = Store(root)
     assert rows["train-estimator"]["reused"]
@@ -144,6 +149,20 @@ def test_train_with_two_workers_runs_the_estimator_chain_beside_the_demos(
                     name,
                 )
     assert store.open("policy@latest").attrs["kind"] == "adaptive"
+    # what ran ahead while a process waited (if one did) is what this evaluate resumes
+    assert summary["notes"] == []
+    evaluated = subprocess.run(
+        _roboninja(
+            "evaluate",
+            *("--preset", "tiny", "--env", "geometric", "--collision", "tip", "--workers", "2"),
+            *("--precision", "fp32", "--json", "--data-dir", str(root)),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    assert json.loads(evaluated.stdout)["resumed"] == summary["ahead_episodes"]
     # side by side: RL started (its commit time less its run time) before the demos were
     # committed; one after the other it starts after (commit times are whole seconds)
     rl = store.open(rows["train-policy rl"]["ref"])
@@ -322,6 +341,8 @@ def test_bad_inputs(trained: tuple[Store, dict], cli, tmp_path: Path) -> None:
         "16",
         "32",
     )
+    one_line_error(cli("train", "--workers", "2", "--evaluate-ahead", "lab", "--data-dir", d), "'lab'")
+    one_line_error(cli("train", "--evaluate-ahead", "mpm", "--data-dir", d), "--workers 2")
     one_line_error(cli("train-policy", "--data", "demos@v1", "--data-dir", d), "'demos' dataset")
     one_line_error(cli("train-estimator", "--device", "tpu", "--data-dir", d), "--device")
     one_line_error(cli("train-estimator", "--epochs", "0", "--data-dir", d), "epochs")

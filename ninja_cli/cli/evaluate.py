@@ -16,6 +16,7 @@ from ninja_cli.cli.options import (
     JsonOut,
     PrecisionOpt,
     check_output_folder,
+    comma_items,
     open_store,
     replace_checked,
 )
@@ -131,8 +132,8 @@ def evaluate(
             raise ConfigError("--workers must be at least 1")
         if batch is not None and batch < 1:
             raise ConfigError("--batch must be at least 1")
-        splits = _items(split, "--split")
-        envs, rules = _items(env, "--env"), _items(collision, "--collision")
+        splits = comma_items(split, "--split")
+        envs, rules = comma_items(env, "--env"), comma_items(collision, "--collision")
         bad = [e for e in envs if e not in stage.ENVS] + [r for r in rules if r not in stage.COLLISION_RULES]
         if bad:
             raise ConfigError(
@@ -191,14 +192,6 @@ def evaluate(
         return
     if index is not None:
         out.print(f"report: {index}")
-
-
-def _items(text: str, option: str) -> list[str]:
-    """A comma list option's items, in order, without repeats."""
-    items = list(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
-    if not items:
-        raise ConfigError(f"{option} needs at least one value")
-    return items
 
 
 def _json_block(summary, tables: list[Path]) -> dict:

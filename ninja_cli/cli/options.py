@@ -91,3 +91,11 @@ def checked(make):
         return make()
     except ValueError as e:
         raise ConfigError(str(e)) from None
+
+
+def comma_items(text: str, option: str) -> list[str]:
+    """A comma list option's items, in order, without repeats."""
+    items = list(dict.fromkeys(t.strip() for t in text.split(",") if t.strip()))
+    if not items:
+        raise ConfigError(f"{option} needs at least one value")
+    return items

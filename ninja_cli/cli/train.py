@@ -17,6 +17,7 @@ from ninja_cli.cli.options import (
     PresetOpt,
     TensorboardOpt,
     check_output_folder,
+    comma_items,
     open_store,
 )
 from ninja_cli.compute.executors import Executor
@@ -45,6 +46,18 @@ def train(
         str | None,
         typer.Option(help="Use this estimator instead of training one (same image size as the cores)."),
     ] = None,
+    evaluate_ahead: Annotated[
+        str | None,
+        typer.Option(
+            help="Comma list of envs (geometric, mpm). With --workers 2 or more, a core that would"
+            " only wait for the other chain runs the episodes of the methods already trained that"
+            " `roboninja evaluate --env ENVS --collision RULES --preset P --workers N` (its other"
+            " options at their defaults, N this --workers) needs; that evaluate then resumes them."
+        ),
+    ] = None,
+    evaluate_collision: Annotated[
+        str, typer.Option(help="The collision rules of --evaluate-ahead: blade, tip or a comma list.")
+    ] = "blade",
     tensorboard: TensorboardOpt = None,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = Precision.auto,
@@ -58,15 +71,33 @@ def train(
     call does no work.
 
     Example: roboninja gen-cores --preset quick && roboninja train --preset quick --workers 2
+    --evaluate-ahead geometric,mpm --evaluate-collision tip,blade
     """
     from ninja_cli.learning.nets.training import resolve_device
-    from stages import optimize_demos
+    from stages import evaluate, optimize_demos
     from stages import train as stage
 
     with user_errors():
         check_output_folder(tensorboard, "--tensorboard")
         if workers < 1:
             raise ConfigError("--workers must be at least 1")
+        ahead = None
+        if evaluate_ahead is not None:
+            envs = comma_items(evaluate_ahead, "--evaluate-ahead")
+            rules = comma_items(evaluate_collision, "--evaluate-collision")
+            bad = [e for e in envs if e not in evaluate.ENVS] + [
+                r for r in rules if r not in evaluate.COLLISION_RULES
+            ]
+            if bad:
+                raise ConfigError(
+                    f"unknown {bad[0]!r}: --evaluate-ahead takes {', '.join(evaluate.ENVS)}, "
+                    f"--evaluate-collision takes {', '.join(evaluate.COLLISION_RULES)}"
+                )
+            if workers < 2:
+                raise ConfigError(
+                    "--evaluate-ahead fills a core's wait for the other chain: it needs --workers 2 or more"
+                )
+            ahead = stage.EvaluateAhead(tuple(envs), tuple(rules), workers)
         batch = presets.optimize(preset).batch
         settings = optimize_demos.RunSettings(executor, workers, ray_address, 0, batch)
         with progress_bars() as on_step:
@@ -79,6 +110,7 @@ def train(
                 precision=precision,
                 estimator_ref=estimator,
                 tensorboard=tensorboard,
+                ahead=ahead,
                 on_step=on_step,
             )
     if json_out:
@@ -95,3 +127,9 @@ def train(
         table.add_row(row.stage, row.ref, "reused" if row.reused else "new", f"{row.seconds:.0f} s", headline)
     out.print(table)
     out.print(f"{summary.cores} → deployable models in {summary.seconds:.0f} s")
+    if ahead is not None:
+        out.print(
+            f"evaluation episodes run ahead: {summary.ahead_episodes} (`roboninja evaluate` resumes them)"
+        )
+    for note in summary.notes:
+        out.print(note)

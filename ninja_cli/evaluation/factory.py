@@ -93,8 +93,9 @@ def resolve_models(
         policies[method] = ds
     models = Models(estimator, policies)
     if "nn" in methods:
-        source = (
+        source = (  # the demos of the policies evaluated beside it, else of the newest ones
             policies.get("roboninja")
+            or policies.get("non_adaptive")
             or latest_policy(store, "adaptive")
             or latest_policy(store, "non_adaptive")
         )

@@ -24,8 +24,8 @@ from ninja_cli.sim.config import SimConfig
 
 
 def default_batch(env: str, episodes: int, workers: int) -> int:
-    """Geometric episodes are cheap, so one batch per method; MPM scenes of a batch cost the sum of
-    their particles even once finished, so a few per job, spread over the workers."""
+    """Geometric episodes are cheap, so one batch per method; MPM jobs are a few scenes each
+    (a finished scene is frozen and costs a copy, `CuttingSim.step`), spread over the workers."""
     if env == "geometric":
         return max(1, episodes)
     return max(1, min(4, math.ceil(episodes / max(1, workers))))
