@@ -185,6 +185,7 @@ def touchable_points(contour: np.ndarray, scene: SceneConfig, n: int, spacing: f
     frac = ((s - cum[i]) / np.maximum(length[i], 1e-15))[:, None]
     pts = ring[i] + frac * seg[i]
     polygon = shapely.Polygon(contour)
+    shapely.prepare(polygon)  # it is the first argument below: prepared, ~6× faster
     eps = 1e-6
     far = 1.0
     left = shapely.linestrings(
@@ -193,7 +194,7 @@ def touchable_points(contour: np.ndarray, scene: SceneConfig, n: int, spacing: f
     up = shapely.linestrings(
         np.stack([np.stack([pts[:, 0], pts[:, 1] + eps], 1), np.stack([pts[:, 0], pts[:, 1] + far], 1)], 1)
     )
-    free = ~shapely.intersects(left, polygon) | ~shapely.intersects(up, polygon)
+    free = ~shapely.intersects(polygon, left) | ~shapely.intersects(polygon, up)
     on_board = pts[:, 1] <= scene.meat_lower[1] + 1e-6
     pts = pts[free & ~on_board]
     if len(pts) == 0:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import shapely
 
@@ -38,9 +40,16 @@ def covering_mask(contour: np.ndarray, image: ImageConfig) -> np.ndarray:
     changed the next estimate."""
     polygon = shapely.Polygon(contour)
     shapely.prepare(polygon)
+    return shapely.intersects(polygon, _pixel_squares(image))
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_squares(image: ImageConfig) -> np.ndarray:
+    """(R, R) shapely boxes of the pixels, edges included: the same for every core of an image
+    size, and making them cost ~6× the test against a core."""
     x, y = pixel_centres(image)
-    h = (image.x_range[1] - image.x_range[0]) / image.resolution / 2 * (1 + 1e-9)  # edges included
-    return shapely.intersects(polygon, shapely.box(x - h, y - h, x + h, y + h))
+    h = (image.x_range[1] - image.x_range[0]) / image.resolution / 2 * (1 + 1e-9)
+    return shapely.box(x - h, y - h, x + h, y + h)
 
 
 def rasterize(contour: np.ndarray, image: ImageConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -96,7 +96,7 @@ def rollout_contacts(
         moved = kinematics.step(pose, np.stack([np.zeros(b), travel], 1), step)
         pose = np.where(done[:, None], pose, moved)
         history.append(pose.copy())
-        hit = ~done & shapely.intersects(shapely.points(pose[:, :2]), cores)
+        hit = ~done & shapely.intersects(cores, shapely.points(pose[:, :2]))  # prepared: first
         for k in np.nonzero(hit)[0]:
             found[owner[k]].append(pose[k, :2].copy())
             near = slice(max(j[k] - LEARN_ROWS, 0), j[k] + LEARN_ROWS + 1)
