@@ -356,16 +356,32 @@ def _make_class(ti: Any) -> type:
         def substep_fused(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32, store: ti.template()):
             """A whole substep in one launch. With `store` it also keeps the intermediates that
             the backward kernels read (the recompute pass); without, it only advances
-            the state (rollouts, and the gradient's forward pass up to its last chunk).
+            the state (rollouts, and the gradient's forward pass up to its last chunk)."""
+            self.substep_body(f, g, s, store, True)
+
+        @ti.kernel
+        def substeps_serial(self, f0: ti.i32, g0: ti.i32, s: ti.i32, count: ti.i32):
+            """`count` forward substeps from frame f0 (global substep g0) in one launch, for the
+            CPU, where every loop is serial anyway: the same operations in the same order as
+            `count` launches of `substep_fused`, without ~27 kernel calls from Python a move."""
+            ti.loop_config(serialize=True)
+            for j in range(count):
+                self.substep_body((f0 + j) % self.frames, g0 + j, s, False, False)
+
+        @ti.func
+        def substep_body(self, f, g, s, store: ti.template(), top: ti.template()):
+            """The four phases of a substep; `top`: they are the kernel's outermost loops.
             Frozen scenes (`active`) cost a copy per particle: each scene has its own grid, so
             the others' values do not change by a bit."""
-            ti.loop_config(serialize=self.serial)
+            if ti.static(top):
+                ti.loop_config(serialize=self.serial)
             for b in range(self.batch):
                 if self.active[b]:
                     for node in ti.grouped(ti.ndrange(*self.grid_shape)):
                         self.grid_m[f, b, node] = 0.0
                         self.grid_mv[f, b, node] = ti.Vector.zero(self.real, self.dim)
-            ti.loop_config(serialize=self.serial)
+            if ti.static(top):
+                ti.loop_config(serialize=self.serial)
             for b in range(self.batch):
                 nf = (f + 1) % self.frames
                 for p in range(self.scene_start[b], self.scene_start[b + 1]):
@@ -382,14 +398,16 @@ def _make_class(ti: Any) -> type:
                         self.p2g_particle(f, p, F_tmp, U, sig, V, False)
                     else:
                         self.F[nf, p] = self.F[f, p]
-            ti.loop_config(serialize=self.serial)
+            if ti.static(top):
+                ti.loop_config(serialize=self.serial)
             for b in range(self.batch):
                 if self.active[b]:
                     for node in ti.grouped(ti.ndrange(*self.grid_shape)):
                         self.grid_node(
                             f, g, s, ti.Vector([b] + [node[d] for d in ti.static(range(self.dim))])
                         )
-            ti.loop_config(serialize=self.serial)
+            if ti.static(top):
+                ti.loop_config(serialize=self.serial)
             for b in range(self.batch):
                 nf = (f + 1) % self.frames
                 for p in range(self.scene_start[b], self.scene_start[b + 1]):
@@ -499,6 +517,15 @@ def _make_class(ti: Any) -> type:
             """Advance frame f by one substep (global substep g, inside action step s);
             `store` keeps what back-propagating through it needs."""
             self.substep_fused(f, g, s, n, store and self.requires_grad)
+
+        def substeps(self, f: int, g: int, s: int, count: int, n: int) -> None:
+            """Advance `count` substeps without storing, from frame f (global substep g, inside
+            action step s): one launch on the CPU, one a substep on CUDA (parallel loops)."""
+            if self.serial:
+                self.substeps_serial(f, g, s, count)
+                return
+            for j in range(count):
+                self.substep_fused((f + j) % self.frames, g + j, s, n, False)
 
         def substep_grad(self, f: int, g: int, s: int, n: int) -> None:
             """Back-propagate through substep f, whose forward values are stored in frame f."""

@@ -155,9 +155,8 @@ class CuttingSim:
         move = np.stack([kinematics.substep_poses(pair, n_sub) for pair in pairs])
         self._set_knife(move)
         self.mpm.work.fill(0)
-        for j in range(n_sub):
-            self.mpm.substep(f, j, 0, self.n)
-            f = (f + 1) % frames
+        self.mpm.substeps(f, 0, 0, n_sub, self.n)
+        f = (f + n_sub) % frames
         if frames > 2:
             self.mpm.copy_frame(f, 0, self.n)
             f = 0
@@ -242,9 +241,8 @@ class CuttingSim:
         if 0 in snapshot_steps:
             snapshots[0] = self._split(self._read_frame(0)[0])
         for s in range(n_steps):
-            for j in range(n_sub):
-                self.mpm.substep(f, s * n_sub + j, s, self.n)
-                f = (f + 1) % frames  # two frames used alternately, or a chunk's worth
+            self.mpm.substeps(f, s * n_sub, s, n_sub, self.n)
+            f = (f + n_sub) % frames  # two frames used alternately, or a chunk's worth
             if frames > 2:
                 self.mpm.copy_frame(f, 0, self.n)
                 f = 0
@@ -346,6 +344,9 @@ class CuttingSim:
     def _run_chunk(self, a0: int, a1: int, store: bool) -> None:
         n_sub = self.config.substeps_per_action
         for s in range(a0, a1):
+            if not store:
+                self.mpm.substeps((s - a0) * n_sub, s * n_sub, s, n_sub, self.n)
+                continue
             for j in range(n_sub):
                 self.mpm.substep((s - a0) * n_sub + j, s * n_sub + j, s, self.n, store)
 
