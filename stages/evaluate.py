@@ -147,14 +147,10 @@ def stored_params(request: EvaluationRequest, sim: SimConfig | None, used: Preci
 
 @dataclass
 class _Plan:
-    """What `run` and `run_ahead` share: the cores, models and run area of a request, and its
-    jobs not yet done (one method on a few cores each)."""
+    """What `run` and `run_ahead` share: a request's models, cores and run area, and its jobs
+    not yet done (one method on a few cores each)."""
 
-    cores_ds: Dataset
-    cores: CoreSet
     models: Models
-    sim: SimConfig | None
-    used: Precision
     per_split: dict[str, list[int]]
     indices: list[int]
     batch: int
@@ -234,7 +230,7 @@ def _plan(
                     "contours": [cores.contour(i) for i in chunk],
                 }
             )
-    return _Plan(cores_ds, cores, models, sim, used, per_split, indices, batch, run_dir, jobs, resumed)
+    return _Plan(models, per_split, indices, batch, run_dir, jobs, resumed)
 
 
 def run_ahead(store: Store, request: EvaluationRequest, settings: RunSettings) -> Iterator[tuple[int, int]]:

@@ -467,6 +467,8 @@ def run(
             summary.ahead_episodes = idle.episodes
             summary.notes += [idle.error] if idle.error else []
     else:
+        if ahead is not None:  # one process runs every stage: it never waits for another
+            summary.notes.append("nothing evaluated ahead: that needs --workers 2 or more on the CPU")
         stage_progress("optimize-demos → train-policy non_adaptive", 0)
         demo_rows, data_refs = _demos_chain(store, cores_ds, preset, demo_settings, on_step)
         non_adaptive = supervised("non_adaptive", data_refs)

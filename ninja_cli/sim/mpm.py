@@ -98,9 +98,8 @@ def _make_class(ti: Any) -> type:
             # grid skipped (a finished closed-loop episode, an unused batch slot). Forward only.
             self.active = ti.field(ti.i32, self.batch)
             self.active.fill(1)
-            self.scene_start = ti.field(
-                ti.i32, self.batch + 1
-            )  # scene b's particles: [start[b], start[b + 1])
+            # scene b's particles: [scene_start[b], scene_start[b + 1])
+            self.scene_start = ti.field(ti.i32, self.batch + 1)
             self._set_params()
 
         def _set_params(self) -> None:
