@@ -249,23 +249,29 @@ def run_ahead(store: Store, request: EvaluationRequest, settings: RunSettings) -
         yield finished, pending
 
 
-def run(
-    store: Store,
-    request: EvaluationRequest,
-    settings: RunSettings,
-    *,
-    on_step: Progress | None = None,
-    commit: bool = True,
-) -> EvaluationSummary:
-    """Evaluate `request` and commit an `evaluation` version (unless `commit` is False, for
-    ablation sweeps). An identical committed evaluation (same models, cores, env and parameters,
-    however it was scheduled) is reused, not rerun."""
+@dataclass
+class _Pending:
+    """One request of `run_many` that has episodes to run or to commit."""
+
+    request: EvaluationRequest
+    plan: _Plan
+    cores: CoreSet
+    params: dict
+    parents: list[Dataset]
+    models_used: dict[str, str]
+    label: str
+    finished: int = 0
+
+
+def _prepare(
+    store: Store, request: EvaluationRequest, settings: RunSettings, commit: bool
+) -> EvaluationSummary | _Pending:
+    """The committed evaluation `request` asks for, if an identical one exists, or its plan."""
     t0 = time.perf_counter()
     used = resolve(request.precision, "cpu")
-    env, splits, methods, collision = request.env, request.splits, request.methods, request.collision
     opened = _models(store, request)
     cores_ds, cores, _, models = opened
-    sim = presets.simulator(request.preset) if env == "mpm" else None
+    sim = presets.simulator(request.preset) if request.env == "mpm" else None
     params = stored_params(request, sim, used)
     parents = [cores_ds, models.estimator, *models.policies.values()]
     if models.nn_demos is not None:
@@ -275,23 +281,81 @@ def run(
     if existing is not None:
         return EvaluationSummary(
             existing.ref,
-            env,
-            splits,
-            methods,
+            request.env,
+            request.splits,
+            request.methods,
             int(existing.group["meta/method"].shape[0]),
             0,
             existing.attrs["table"],
             time.perf_counter() - t0,
             models_used,
             reused=True,
-            collision=collision,
+            collision=request.collision,
         )
     plan = _plan(store, request, settings, opened, used)
-    run_dir, indices = plan.run_dir, plan.indices
-    total, finished = len(methods) * len(indices), plan.resumed
-    label = f"evaluate ({env})"
+    label = f"evaluate ({request.env}, {request.collision})"
+    return _Pending(request, plan, cores, params, parents, models_used, label, plan.resumed)
+
+
+def _finish(
+    store: Store, pending: _Pending, settings: RunSettings, commit: bool, t0: float
+) -> EvaluationSummary:
+    """Table I from the run area, and its evaluation version committed (unless not `commit`)."""
+    request, plan = pending.request, pending.plan
+    splits, methods = request.splits, request.methods
+    split_of = {i: s for s in splits for i in plan.per_split[s]}
+    results = [
+        EpisodeResult(m, i, split_of[i], plan.run_dir.load_part(plan.part_key(m, i))[0])
+        for m in methods
+        for i in plan.indices
+    ]
+    table = table_i(results, methods, splits)
+    summary = EvaluationSummary(
+        ref="",
+        env=request.env,
+        splits=splits,
+        methods=methods,
+        episodes=len(results),
+        resumed=plan.resumed,
+        table=table,
+        models=pending.models_used,
+        collision=request.collision,
+    )
+    if commit:
+        run_params = to_params(settings) | {"executor": settings.executor.value, "batch": plan.batch}
+        with writer(
+            store, "evaluation", stage="evaluate", params=pending.params, parents=pending.parents
+        ) as w:
+            write_evaluation(w, results, request, table, pending.cores, run_params)
+            w.attrs.update(precision=described(resolve(request.precision, "cpu"), request.precision, "cpu"))
+        assert w.dataset is not None
+        summary.ref = w.dataset.ref
+        plan.run_dir.remove()
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def run_many(
+    store: Store,
+    requests: list[EvaluationRequest],
+    settings: RunSettings,
+    *,
+    on_step: Progress | None = None,
+    commit: bool = True,
+) -> list[EvaluationSummary]:
+    """Evaluate every request and commit an `evaluation` version each (unless `commit` is False,
+    for ablation sweeps), in their order. Their jobs share one pool of workers, the simulated
+    ones first: one start-up for all, and no worker idle at the end of one evaluation while the
+    other finishes its last job. An identical committed evaluation (same models, cores, env and
+    parameters, however it was scheduled) is reused, not rerun."""
+    t0 = time.perf_counter()
+    prepared = [_prepare(store, r, settings, commit) for r in requests]
+    pending = [p for p in prepared if isinstance(p, _Pending)]
+    owner = {id(job): p for p in pending for job in p.plan.jobs}
+    jobs = sorted((job for p in pending for job in p.plan.jobs), key=lambda job: job["env"] != "mpm")
     if on_step:
-        on_step(label, finished, total)
+        for p in pending:
+            on_step(p.label, p.finished, len(p.request.methods) * len(p.plan.indices))
 
     def job_progress(message: tuple) -> None:
         method, chunk, moves, ended = message
@@ -300,45 +364,33 @@ def run(
 
     for job, parts in run_jobs(
         run_job,
-        plan.jobs,
+        jobs,
         executor=settings.executor,
         workers=settings.workers,
         ray_address=settings.ray_address,
         on_progress=job_progress,
     ):
+        p = owner[id(job)]
         for arrays, meta in parts:
-            run_dir.save_part(plan.part_key(job["method"], meta["core_index"]), arrays, meta)
-        finished += len(parts)
+            p.plan.run_dir.save_part(p.plan.part_key(job["method"], meta["core_index"]), arrays, meta)
+        p.finished += len(parts)
         if on_step:
-            on_step(label, finished, total)
-    split_of = {i: s for s in splits for i in plan.per_split[s]}
-    results = [
-        EpisodeResult(m, i, split_of[i], run_dir.load_part(plan.part_key(m, i))[0])
-        for m in methods
-        for i in indices
+            on_step(p.label, p.finished, len(p.request.methods) * len(p.plan.indices))
+    return [
+        p if isinstance(p, EvaluationSummary) else _finish(store, p, settings, commit, t0) for p in prepared
     ]
-    table = table_i(results, methods, splits)
-    summary = EvaluationSummary(
-        ref="",
-        env=env,
-        splits=splits,
-        methods=methods,
-        episodes=len(results),
-        resumed=plan.resumed,
-        table=table,
-        models=models_used,
-        collision=collision,
-    )
-    if commit:
-        run_params = to_params(settings) | {"executor": settings.executor.value, "batch": plan.batch}
-        with writer(store, "evaluation", stage="evaluate", params=params, parents=parents) as w:
-            write_evaluation(w, results, request, table, cores, run_params)
-            w.attrs.update(precision=described(used, request.precision, "cpu"))
-        assert w.dataset is not None
-        summary.ref = w.dataset.ref
-        run_dir.remove()
-    summary.seconds = time.perf_counter() - t0
-    return summary
+
+
+def run(
+    store: Store,
+    request: EvaluationRequest,
+    settings: RunSettings,
+    *,
+    on_step: Progress | None = None,
+    commit: bool = True,
+) -> EvaluationSummary:
+    """`run_many` of one request."""
+    return run_many(store, [request], settings, on_step=on_step, commit=commit)[0]
 
 
 def write_evaluation(

@@ -100,6 +100,20 @@ def test_geometric_env_reuses_an_identical_evaluation_and_writes_a_report(
     assert "bootstrap" in md and "] |" in md
 
 
+def test_evaluations_of_one_call_share_one_pool_and_equal_separate_ones(
+    cli, store: Store, tmp_path: Path
+) -> None:
+    apart_root = tmp_path / "apart"
+    shutil.copytree(store.root, apart_root)
+    args = ("evaluate", "--preset", "tiny", "--methods", "greedy,non_adaptive", "--split", "eval")
+    args += ("--collision", "tip", "--workers", "2")
+    together = cli.json(*args, "--env", "geometric,mpm", "--data-dir", store.root)["evaluations"]
+    apart = [cli.json(*args, "--env", env, "--data-dir", apart_root) for env in ("geometric", "mpm")]
+    assert [e["env"] for e in together] == ["geometric", "mpm"]
+    for one, alone in zip(together, apart, strict=True):
+        assert not one["reused"] and one["table"] == alone["table"]
+
+
 def _as_schema_1(path: Path) -> None:
     """Make a committed evaluation what roboninja wrote before data/action: schema 1, no array."""
     shutil.rmtree(path / "data" / "action")  # its files are read-only, its folders not

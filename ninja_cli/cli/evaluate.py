@@ -173,15 +173,15 @@ def evaluate(
             _report_ablation(result, store.root / "tables", json_out)
             return
         chosen = stage.parse_methods(methods)
+        requests = [request(each_env, rule, chosen) for each_env in envs for rule in rules]
+        with progress_bars() as on_step:
+            summaries = stage.run_many(store, requests, settings, on_step=on_step)
         done = []
-        for each_env in envs:
-            for rule in rules:
-                with progress_bars() as on_step:
-                    summary = stage.run(store, request(each_env, rule, chosen), settings, on_step=on_step)
-                tables = _write_tables(summary, store.root / "tables")
-                if not json_out:
-                    _print_summary(summary, tables)
-                done.append((summary, tables))
+        for summary in summaries:
+            tables = _write_tables(summary, store.root / "tables")
+            if not json_out:
+                _print_summary(summary, tables)
+            done.append((summary, tables))
         index = _write_reports(store, [s for s, _ in done], report, workers) if report is not None else None
     if json_out:
         blocks = [_json_block(summary, tables) for summary, tables in done]

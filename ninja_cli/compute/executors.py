@@ -63,11 +63,11 @@ def run_jobs(
         while pending:
             while not queue.empty():
                 report(queue.get())
-            for item in list(pending):
-                job, handle = item
-                if handle.ready():
-                    pending.remove(item)
-                    yield job, handle.get()
+            ready = [item for item in pending if item[1].ready()]
+            # by identity: jobs compare as dicts of arrays, which have no truth value
+            pending = [item for item in pending if all(item is not r for r in ready)]
+            for job, handle in ready:
+                yield job, handle.get()
             if pending:
                 pending[0][1].wait(0.2)
         # let the workers exit on their own: a terminated worker that had imported numcodecs
