@@ -198,16 +198,20 @@ def evaluate(
     mm = 1000.0 * scene.meters_per_unit
     out: dict[str, dict[str, float]] = {"iou": {}, "front_error_mm": {}, "under_cover_mm": {}}
     true = pool.masks.numpy() > 0.5
+    empty: torch.Tensor | None = None  # P(core) of k = 0: every draw feeds the same empty maps
     for k in ks:
         ious, fronts, unders = [], [], []
         for _ in range(draws):
             core = torch.arange(len(pool))
             from_rollout = torch.full((len(pool),), rollout)
             points, valid = sample_points(pool, core, torch.full((len(pool),), k), generator, from_rollout)
-            if prior is None:
-                p = estimator.probability(images.collision_maps(points, valid, estimator.image))
-            else:
+            if prior is not None:
                 p = prior[None].expand(len(pool), -1, -1)
+            elif k == 0 and empty is not None:
+                p = empty
+            else:
+                p = estimator.probability(images.collision_maps(points, valid, estimator.image))
+                empty = p if k == 0 else empty
             pred = images.core_from_probability(p.cpu().numpy(), threshold)
             ious.append(iou(pred, true))
             offsets = front_offsets(pred, true, estimator.image, scene) * mm
