@@ -3,21 +3,25 @@
     python benchmarks/sac_step.py                      # batches 64, 128, 256 at 32 px, one thread
     python benchmarks/sac_step.py --resolution 64 --batches 128 --threads 2
 
-SB3's SAC and our `LeanSAC` (`rl.sac`, the stage's) with our networks (`rl.networks`) on random
-observations of the training env's shape: the buffer is filled, then `train(gradient_steps=N)`
-is timed, best of `--repeats`, the two alternating. Per batch size it prints both and the ratio
-lean / SB3; then each batch's lean cost as a ratio to the first batch's, beside the ratio of the
-batch sizes (well below the batch ratio: the step is bound by per-call overhead, not compute).
+SB3's SAC, our `LeanSAC` (`rl.sac`, the stage's) and `LeanSAC` with SB3's replay buffer instead
+of its pixel-major one, all with our networks (`rl.networks`) on random observations of the
+training env's shape: the buffer is filled, then `train(gradient_steps=N)` is timed, best of
+`--repeats`, the three alternating. Per batch size it prints each and the ratios lean / SB3 and
+lean / lean on SB3's buffer; then each batch's lean cost as a ratio to the first batch's, beside
+the ratio of the batch sizes (well below the batch ratio: the step is bound by per-call
+overhead, not compute).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import gymnasium as gym
 import torch
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.sac.policies import SACPolicy
 
 from ninja_cli.learning.nets.precision import cpu_info
@@ -40,7 +44,7 @@ class RandomImages(gym.Env):
         return self.observation_space.sample(), 0.0, False, False, {}
 
 
-def built(cls: type[SAC], resolution: int, batch: int) -> SAC:
+def built(cls: type[SAC], resolution: int, batch: int, **kwargs: Any) -> SAC:
     model = cls(
         SACPolicy,
         RandomImages(resolution),
@@ -50,6 +54,7 @@ def built(cls: type[SAC], resolution: int, batch: int) -> SAC:
         policy_kwargs=policy_kwargs(SACNetConfig(resolution=resolution)),
         seed=0,
         device="cpu",
+        **kwargs,
     )
     model.learn(4 * batch + 10)  # fills the buffer (and warms the kernels up)
     return model
@@ -76,7 +81,11 @@ def main() -> None:
     print(f"SAC gradient step, {args.resolution} px, {args.threads} torch thread(s), {args.steps} steps each")
     reference = None
     for batch in batches:
-        models = {"sb3": built(SAC, args.resolution, batch), "lean": built(LeanSAC, args.resolution, batch)}
+        models = {
+            "sb3": built(SAC, args.resolution, batch),
+            "sb3 buffer": built(LeanSAC, args.resolution, batch, replay_buffer_class=ReplayBuffer),
+            "lean": built(LeanSAC, args.resolution, batch),
+        }
         best = {name: float("inf") for name in models}
         for _ in range(args.repeats):
             for name, model in models.items():
@@ -84,7 +93,8 @@ def main() -> None:
         reference = reference or (batch, best["lean"])
         print(
             f"  batch {batch:4d}: SB3 {1000 * best['sb3']:6.1f} ms, lean {1000 * best['lean']:6.1f} ms"
-            f" (×{best['lean'] / best['sb3']:.2f}); lean ×{best['lean'] / reference[1]:.2f} batch"
+            f" (×{best['lean'] / best['sb3']:.2f}), lean on SB3's buffer {1000 * best['sb3 buffer']:6.1f} ms"
+            f" (lean ×{best['lean'] / best['sb3 buffer']:.2f}); lean ×{best['lean'] / reference[1]:.2f} batch"
             f" {reference[0]}'s time for ×{batch / reference[0]:.0f} its samples"
         )
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.sac.policies import SACPolicy
 
 from ninja_cli.learning.rl.networks import (
@@ -18,7 +19,7 @@ from ninja_cli.learning.rl.networks import (
     observation_space,
     policy_kwargs,
 )
-from ninja_cli.learning.rl.sac import LeanSAC, plain_state
+from ninja_cli.learning.rl.sac import LeanSAC, PixelMajorBuffer, plain_state
 
 RESOLUTION = 16
 
@@ -100,3 +101,49 @@ def test_a_lean_policy_stores_in_the_plain_layout_and_loads_into_sb3s() -> None:
         torch.testing.assert_close(
             plain.actor(obs, deterministic=True), lean.policy.actor(obs, deterministic=True)
         )
+
+
+def test_the_pixel_major_buffer_samples_sb3s_batches_channels_last() -> None:
+    env = RandomImages()
+    env.observation_space.seed(0)
+    space, actions = env.observation_space, env.action_space
+    buffers = [cls(50, space, actions, device="cpu") for cls in (ReplayBuffer, PixelMajorBuffer)]
+    rng = np.random.default_rng(0)
+    for _ in range(60):  # wraps around
+        obs, nxt = space.sample()[None], space.sample()[None]
+        act, rew, done = rng.uniform(-1, 1, (1, 2)), rng.normal(size=1), rng.random(1) < 0.2
+        for buffer in buffers:
+            buffer.add(obs, nxt, act, rew, done, [{}])
+    reference, pixel_major = buffers
+    np.testing.assert_array_equal(reference.observations, pixel_major.observations)  # checkpoints
+    np.random.seed(3)
+    a = reference.sample(16)
+    np.random.seed(3)
+    b = pixel_major.sample(16)
+    for name in ("observations", "actions", "next_observations", "dones", "rewards"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert b.observations.is_contiguous(memory_format=torch.channels_last)
+    assert b.next_observations.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_lean_sac_learns_the_same_weights_from_either_buffer() -> None:
+    models = []
+    for cls in (ReplayBuffer, PixelMajorBuffer):
+        env = RandomImages()
+        env.observation_space.seed(0)
+        model = LeanSAC(
+            SACPolicy,
+            env,
+            buffer_size=200,
+            learning_starts=100,
+            batch_size=16,
+            replay_buffer_class=cls,
+            policy_kwargs=policy_kwargs(SACNetConfig(resolution=RESOLUTION)),
+            seed=0,
+            device="cpu",
+        )
+        assert type(model.replay_buffer) is cls
+        model.learn(130)
+        models.append(model.policy.state_dict())
+    for name, tensor in models[0].items():
+        assert torch.equal(tensor, models[1][name]), name

@@ -9,7 +9,8 @@ coefficient, twin critics, Polyak-averaged targets) and skips what it throws awa
   before the next critic step), so the actor's gradient is the same;
 - the actor loss back-propagates only into the actor (`backward(inputs=…)`);
 - Polyak averaging is one `torch._foreach_lerp_` over the critic's parameters;
-- Adam is the fused CPU kernel and the networks and replay batches are channels-last;
+- Adam is the fused CPU kernel and the networks and replay batches are channels-last, the
+  replay images stored pixel-major so a batch needs no transpose (`PixelMajorBuffer`);
 - the losses reach the logger once per `train` call, not as a float per step.
 Measured on one AVX2 thread (`python benchmarks/sac_step.py`, batch 64), a step costs 0.76× SB3's
 (docs/benchmarks.md, session 12). The random draws happen in SB3's order, so from the same state
@@ -23,6 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
 
 CHANNELS_LAST = torch.channels_last
@@ -35,6 +38,7 @@ class LeanSAC(SAC):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
         policy_kwargs["optimizer_kwargs"] = {"fused": True} | policy_kwargs.get("optimizer_kwargs", {})
+        kwargs.setdefault("replay_buffer_class", PixelMajorBuffer)
         super().__init__(*args, policy_kwargs=policy_kwargs, **kwargs)
         lean = not (self.use_sde or self.batch_norm_stats or self.policy.share_features_extractor)
         if not lean or self.ent_coef_optimizer is None:
@@ -108,6 +112,44 @@ class LeanSAC(SAC):
         self.logger.record("train/actor_loss", means["actor"])
         self.logger.record("train/critic_loss", means["critic"])
         self.logger.record("train/ent_coef_loss", means["ent_coef_loss"])
+
+
+class PixelMajorBuffer(ReplayBuffer):
+    """SB3's replay buffer holding the image observations pixel-major, (N, envs, H, W, C).
+
+    A sampled batch is then already in the networks' channels-last layout (a view), not a
+    channel-major copy that `contiguous(channels_last)` transposes again: at 3 channels that
+    transpose was most of the copying in a step. `observations` and `next_observations` stay
+    SB3's (N, envs, C, H, W) shape as views of the same memory, so `add` and the checkpoints
+    read and write them as before; the draws and the values sampled are SB3's."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if self.optimize_memory_usage or len(self.obs_shape) != 3:
+            raise ValueError("PixelMajorBuffer holds (C, H, W) images, without optimize_memory_usage")
+        c, h, w = self.obs_shape
+        self._pixels = [
+            np.zeros((self.buffer_size, self.n_envs, h, w, c), self.observations.dtype) for _ in "on"
+        ]
+        self.observations, self.next_observations = (p.transpose(0, 1, 4, 2, 3) for p in self._pixels)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> ReplayBufferSamples:
+        if env is not None:  # VecNormalize normalizes channel-major arrays
+            return super()._get_samples(batch_inds, env)
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        obs, next_obs = (
+            torch.from_numpy(p[batch_inds, env_indices]).permute(0, 3, 1, 2).to(self.device)
+            for p in self._pixels
+        )
+        rest = (
+            self.actions[batch_inds, env_indices, :],
+            (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(
+                -1, 1
+            ),
+            self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
+        )
+        actions, dones, rewards = map(self.to_torch, rest)
+        return ReplayBufferSamples(obs, actions, next_obs, dones, rewards)
 
 
 def plain_state(policy: torch.nn.Module) -> dict[str, np.ndarray]:
