@@ -351,6 +351,9 @@ def run_many(
     t0 = time.perf_counter()
     prepared = [_prepare(store, r, settings, commit) for r in requests]
     pending = [p for p in prepared if isinstance(p, _Pending)]
+    if len({p.plan.run_dir.path for p in pending}) < len(pending):
+        # the first to commit would remove the run area the other still reads
+        raise NinjaError("evaluate each env and collision rule once per call")
     owner = {id(job): p for p in pending for job in p.plan.jobs}
     jobs = sorted((job for p in pending for job in p.plan.jobs), key=lambda job: job["env"] != "mpm")
     if on_step:

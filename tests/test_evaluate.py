@@ -112,6 +112,11 @@ def test_evaluations_of_one_call_share_one_pool_and_equal_separate_ones(
     assert [e["env"] for e in together] == ["geometric", "mpm"]
     for one, alone in zip(together, apart, strict=True):
         assert not one["reused"] and one["table"] == alone["table"]
+    from stages import evaluate as stage
+
+    twice = stage.EvaluationRequest("cores@latest", ["greedy"], ["eval"], "geometric", Preset.tiny)
+    with pytest.raises(NinjaError, match="once per call"):
+        stage.run_many(store, [twice, twice], stage.RunSettings())
 
 
 def _as_schema_1(path: Path) -> None:

@@ -65,7 +65,8 @@ def run_jobs(
                 report(queue.get())
             ready = [item for item in pending if item[1].ready()]
             # by identity: jobs compare as dicts of arrays, which have no truth value
-            pending = [item for item in pending if all(item is not r for r in ready)]
+            done = {id(item) for item in ready}
+            pending = [item for item in pending if id(item) not in done]
             for job, handle in ready:
                 yield job, handle.get()
             if pending:

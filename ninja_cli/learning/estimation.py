@@ -211,7 +211,8 @@ def evaluate(
                 p = empty
             else:
                 p = estimator.probability(images.collision_maps(points, valid, estimator.image))
-                empty = p if k == 0 else empty
+                if k == 0:
+                    empty = p
             pred = images.core_from_probability(p.cpu().numpy(), threshold)
             ious.append(iou(pred, true))
             offsets = front_offsets(pred, true, estimator.image, scene) * mm

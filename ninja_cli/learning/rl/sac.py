@@ -129,7 +129,7 @@ class PixelMajorBuffer(ReplayBuffer):
             raise ValueError("PixelMajorBuffer holds (C, H, W) images, without optimize_memory_usage")
         c, h, w = self.obs_shape
         self._pixels = [
-            np.zeros((self.buffer_size, self.n_envs, h, w, c), self.observations.dtype) for _ in "on"
+            np.zeros((self.buffer_size, self.n_envs, h, w, c), self.observations.dtype) for _ in range(2)
         ]
         self.observations, self.next_observations = (p.transpose(0, 1, 4, 2, 3) for p in self._pixels)
 
