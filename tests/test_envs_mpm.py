@@ -52,3 +52,30 @@ def test_the_simulator_is_built_once_and_holds_its_batch(env: MpmEnv) -> None:
     assert env.sim is sim
     with pytest.raises(NinjaError, match=r"holds 1\.\.2 scenes, got 3"):
         env.reset([*CORES, CORES[0]])
+
+
+def test_envs_of_both_collision_rules_share_one_simulator() -> None:
+    """The rule lives in the geometry: a worker builds (and compiles) one simulator for both,
+    and a scene's energies do not depend on which rule's env used the simulator before."""
+    import dataclasses
+
+    from ninja_cli import presets
+    from ninja_cli.evaluation.factory import build_env
+
+    sim = presets.simulator(Preset.tiny)
+    tip, blade = (build_env("mpm", sim, 2, SCENE, rule) for rule in ("tip", "blade"))
+    assert tip.geometric.collision == "tip" and blade.geometric.collision == "blade"
+
+    def energies(env: MpmEnv) -> np.ndarray:
+        start = env.reset(CORES)
+        paths = np.stack([kinematics.poses_from_actions(s, np.zeros((4, 2))) for s in start])
+        return np.array(
+            [env.move(paths[:, s + 1], np.ones(2, bool), np.ones(2, bool)).energy for s in range(4)]
+        )
+
+    first = energies(blade)
+    energies(tip)
+    assert tip.sim is blade.sim
+    assert np.array_equal(energies(blade), first)
+    fresh = MpmEnv(SCENE, dataclasses.replace(sim, batch=2))
+    assert np.array_equal(energies(fresh), first)

@@ -147,3 +147,21 @@ def test_lean_sac_learns_the_same_weights_from_either_buffer() -> None:
         models.append(model.policy.state_dict())
     for name, tensor in models[0].items():
         assert torch.equal(tensor, models[1][name]), name
+
+
+def test_the_policy_mode_is_not_switched_where_no_layer_depends_on_it() -> None:
+    """SB3 walks every module to switch the mode before each action and each `train`; LeanSAC
+    skips it for our networks (no BatchNorm or Dropout), and what it learns is unchanged: a
+    model that does switch learns the same weights to the bit."""
+    learnt = []
+    for switch in (False, True):
+        model = _model(LeanSAC)  # seeds numpy and torch again
+        model.policy.train(True)
+        if switch:
+            del model.policy.set_training_mode  # back to SB3's method
+        model.policy.set_training_mode(False)
+        assert model.policy.training is not switch
+        model.learn(130)
+        learnt.append(model.policy.state_dict())
+    for name, value in learnt[0].items():
+        assert torch.equal(value, learnt[1][name]), name

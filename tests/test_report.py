@@ -605,6 +605,15 @@ def test_figures_drawn_by_workers_are_the_ones_drawn_here(
     for figure in here:
         assert (tmp_path / "episodes" / figure.name).read_bytes() == figure.read_bytes(), figure.name
     assert [d for d, _ in steps] == list(range(1, len(here) + 2))
+    # one pool handed in serves several reports (`roboninja evaluate` with several envs or rules)
+    from ninja_cli.compute.workers import spawn_pool
+
+    with spawn_pool(2) as pool:
+        for name in ("a", "b"):
+            write_report(report.dataset, report.cores, tmp_path / name, workers=2, pool=pool)
+    for name in ("a", "b"):
+        for figure in here:
+            assert (tmp_path / name / "episodes" / figure.name).read_bytes() == figure.read_bytes()
 
 
 @pytest.fixture(scope="module")

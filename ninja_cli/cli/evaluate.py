@@ -273,16 +273,20 @@ def _write_reports(store, summaries: list, folder: Path, workers: int) -> Path:
     and an index page linking them, so `--env geometric,mpm --collision tip,blade` keeps all four."""
     if len(summaries) == 1:
         return _write_report(store, summaries[0].ref, folder, workers)
+    import contextlib
     import html
 
+    from ninja_cli.compute.workers import spawn_pool
+
     links = []
-    for summary in summaries:
-        name = f"{summary.env}-{summary.collision}"
-        page = _write_report(store, summary.ref, folder / name, workers)
-        links.append(
-            f'<li><a href="{name}/{page.name}">{html.escape(summary.ref)}</a>: {summary.env} env, '
-            f"{summary.collision} collisions</li>"
-        )
+    with spawn_pool(workers) if workers > 1 else contextlib.nullcontext() as pool:  # one start-up for all
+        for summary in summaries:
+            name = f"{summary.env}-{summary.collision}"
+            page = _write_report(store, summary.ref, folder / name, workers, pool)
+            links.append(
+                f'<li><a href="{name}/{page.name}">{html.escape(summary.ref)}</a>: {summary.env} env, '
+                f"{summary.collision} collisions</li>"
+            )
     index = folder / "index.html"
     index.write_text(
         "<!doctype html><meta charset='utf-8'><title>roboninja evaluations</title>"
@@ -291,7 +295,7 @@ def _write_reports(store, summaries: list, folder: Path, workers: int) -> Path:
     return index
 
 
-def _write_report(store, ref: str, folder: Path, workers: int) -> Path:
+def _write_report(store, ref: str, folder: Path, workers: int, pool=None) -> Path:
     from ninja_cli.report.ablation_plot import ablation_figure
     from ninja_cli.report.html_report import write_report
     from ninja_cli.report.plots import parent_cores
@@ -311,6 +315,7 @@ def _write_report(store, ref: str, folder: Path, workers: int) -> Path:
             ablations,
             on_step=lambda done, total: on_step("report", done, total),
             workers=workers,
+            pool=pool,
         )
 
 

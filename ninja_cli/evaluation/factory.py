@@ -183,4 +183,17 @@ def build_env(
 
     assert sim is not None
     config = dataclasses.replace(sim, batch=batch)
-    return cached(("env", repr(config), collision), lambda: MpmEnv(scene, config, collision))
+    return cached(
+        ("env", repr(config), collision), lambda: MpmEnv(scene, config, collision, shared_simulator)
+    )
+
+
+def shared_simulator(config: SimConfig) -> Any:
+    """One simulator per grid and process, whatever the collision rule of the env asking: a
+    second build would compile the same kernels again (~5 s a worker)."""
+    from ninja_cli.sim.simulator import CuttingSim
+
+    key = ("simulator", repr(config))
+    if key in _CACHE and not _CACHE[key].alive:  # Taichi was re-initialised since
+        del _CACHE[key]
+    return cached(key, lambda: CuttingSim(config))

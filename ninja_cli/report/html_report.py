@@ -15,6 +15,7 @@ import math
 import re
 import shutil
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from multiprocessing.pool import Pool
 from pathlib import Path
 from urllib.parse import quote
 
@@ -248,9 +249,12 @@ PAGES_PER_JOB = 25  # episode figures one worker draws per job: progress stays l
 # the datasets again (per job) costs far less than 25 figures
 
 
-def _draw_figures(ev: Evaluation, cores: CoreSet, paths: list[Path], workers: int) -> Iterator[int]:
-    """Draw episode e's figure into paths[e]; yield how many were drawn as they finish."""
-    if workers <= 1 or len(paths) <= PAGES_PER_JOB:
+def _draw_figures(
+    ev: Evaluation, cores: CoreSet, paths: list[Path], workers: int, pool: Pool | None = None
+) -> Iterator[int]:
+    """Draw episode e's figure into paths[e]; yield how many were drawn as they finish. `pool`:
+    workers already started (several reports share one), else `workers` are started here."""
+    if (workers <= 1 and pool is None) or len(paths) <= PAGES_PER_JOB:
         for e, path in enumerate(paths):
             plot_episode(ev, e, cores, path)
             yield 1
@@ -260,8 +264,11 @@ def _draw_figures(ev: Evaluation, cores: CoreSet, paths: list[Path], workers: in
         (*at, [(e, str(paths[e])) for e in range(k, min(k + PAGES_PER_JOB, len(paths)))])
         for k in range(0, len(paths), PAGES_PER_JOB)
     ]
-    with spawn_pool(min(workers, len(jobs))) as pool:
+    if pool is not None:
         yield from pool.imap_unordered(_draw_job, jobs)
+        return
+    with spawn_pool(min(workers, len(jobs))) as own:
+        yield from own.imap_unordered(_draw_job, jobs)
 
 
 def _located(ds: Dataset) -> tuple[str, str]:
@@ -284,11 +291,12 @@ def write_report(
     extra_figures: Sequence[Path] = (),
     on_step: Callable[[int, int], None] | None = None,
     workers: int = 1,
+    pool: Pool | None = None,
 ) -> Path:
     """Write the report into `out` (created if needed; an earlier report's files are
     overwritten) and return its index.html. `on_step(done, total)` counts the figures drawn.
     `workers` > 1 draws the episode figures in that many processes (a geometric-env table
-    at 50 + 50 cores has 500 of them)."""
+    at 50 + 50 cores has 500 of them), or `pool`'s workers draw them."""
     missing = [str(p) for p in extra_figures if not Path(p).is_file()]
     if missing:
         raise NinjaError(f"extra figure(s) not found: {', '.join(missing)}")
@@ -305,7 +313,7 @@ def write_report(
         on_step(1, total)
     names = _page_names(ev)
     done = 1
-    for drawn in _draw_figures(ev, cores, [pages / f"{name}{FIGURE}" for name in names], workers):
+    for drawn in _draw_figures(ev, cores, [pages / f"{name}{FIGURE}" for name in names], workers, pool):
         done += drawn
         if on_step:
             on_step(done, total)

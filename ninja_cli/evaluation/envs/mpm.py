@@ -9,7 +9,7 @@ give: the energy of each move and, at the end, where the material actually went.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -29,10 +29,19 @@ class MpmEnv:
     name = "mpm"
     has_energy = True
 
-    def __init__(self, scene: SceneConfig, sim_config: SimConfig, collision: str = "blade") -> None:
+    def __init__(
+        self,
+        scene: SceneConfig,
+        sim_config: SimConfig,
+        collision: str = "blade",
+        simulator: Callable[[SimConfig], CuttingSim] = CuttingSim,
+    ) -> None:
+        """`simulator` builds (or hands out) the simulator of a config: the collision rule lives
+        in the geometry, so envs of both rules can share one simulator and its compiled kernels."""
         self.scene = scene
         self.sim_config = dataclasses.replace(sim_config, scene=scene)  # simulate the env's scene
         self.geometric = GeometricEnv(scene, collision)
+        self.simulator = simulator
         self.sim: CuttingSim | None = None  # built on the first reset: compiling is expensive
         self.contours: list[np.ndarray] = []
 
@@ -46,7 +55,7 @@ class MpmEnv:
         if not 1 <= len(contours) <= capacity:
             raise NinjaError(f"the MPM environment holds 1..{capacity} scenes, got {len(contours)}")
         if self.sim is None or not self.sim.alive:  # one build per env, unless Taichi was re-initialised
-            self.sim = CuttingSim(self.sim_config)
+            self.sim = self.simulator(self.sim_config)
         self.contours = list(contours)
         poses = self.geometric.reset(self.contours)
         self.sim.load(self.contours)

@@ -11,7 +11,9 @@ coefficient, twin critics, Polyak-averaged targets) and skips what it throws awa
 - Polyak averaging is one `torch._foreach_lerp_` over the critic's parameters;
 - Adam is the fused CPU kernel and the networks and replay batches are channels-last, the
   replay images stored pixel-major so a batch needs no transpose (`PixelMajorBuffer`);
-- the losses reach the logger once per `train` call, not as a float per step.
+- the losses reach the logger once per `train` call, not as a float per step;
+- the policy's train/eval mode is not switched where no layer depends on it (SB3 walks
+  every module twice an environment step to do so).
 Measured on one AVX2 thread (`python benchmarks/sac_step.py`, batch 64), a step costs 0.76× SB3's
 (docs/benchmarks.md, session 12). The random draws happen in SB3's order, so from the same state
 both make the same updates to float rounding (`tests/test_lean_sac.py`).
@@ -29,6 +31,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
 
 CHANNELS_LAST = torch.channels_last
+MODE_DEPENDENT = (torch.nn.modules.batchnorm._NormBase, torch.nn.modules.dropout._DropoutNd)  # train ≠ eval
 UPDATE = "lean-1"  # recorded in params: a policy trained by another update is not reused as this one
 
 
@@ -49,6 +52,11 @@ class LeanSAC(SAC):
     def _setup_model(self) -> None:
         super()._setup_model()
         self.policy.to(memory_format=CHANNELS_LAST)
+        if not any(isinstance(m, MODE_DEPENDENT) for m in self.policy.modules()):
+            # SB3 switches the policy's mode before every action and every `train`: a walk over
+            # all its modules (~1 ms each time, 48 000 times in the quick preset) that changes
+            # nothing when no layer behaves differently in training
+            self.policy.set_training_mode = _keep_mode  # type: ignore[method-assign]
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.policy.set_training_mode(True)
@@ -112,6 +120,10 @@ class LeanSAC(SAC):
         self.logger.record("train/actor_loss", means["actor"])
         self.logger.record("train/critic_loss", means["critic"])
         self.logger.record("train/ent_coef_loss", means["ent_coef_loss"])
+
+
+def _keep_mode(mode: bool) -> None:
+    """`set_training_mode` of a policy without mode-dependent layers: nothing to switch."""
 
 
 class PixelMajorBuffer(ReplayBuffer):
