@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from multiprocessing.pool import Pool
 from pathlib import Path
 from typing import Annotated
 
@@ -295,7 +296,7 @@ def _write_reports(store, summaries: list, folder: Path, workers: int) -> Path:
     return index
 
 
-def _write_report(store, ref: str, folder: Path, workers: int, pool=None) -> Path:
+def _write_report(store, ref: str, folder: Path, workers: int, pool: Pool | None = None) -> Path:
     from ninja_cli.report.ablation_plot import ablation_figure
     from ninja_cli.report.html_report import write_report
     from ninja_cli.report.plots import parent_cores

@@ -54,8 +54,8 @@ class LeanSAC(SAC):
         self.policy.to(memory_format=CHANNELS_LAST)
         if not any(isinstance(m, MODE_DEPENDENT) for m in self.policy.modules()):
             # SB3 switches the policy's mode before every action and every `train`: a walk over
-            # all its modules (~1 ms each time, 48 000 times in the quick preset) that changes
-            # nothing when no layer behaves differently in training
+            # all its modules (~0.2 ms each time, 48 000 times in the quick preset, ~10 s) that
+            # changes nothing when no layer behaves differently in training
             self.policy.set_training_mode = _keep_mode  # type: ignore[method-assign]
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
