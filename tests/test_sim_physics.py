@@ -121,6 +121,51 @@ def test_shear_springs_back_below_yield_and_sets_beyond(yield_stress: float, spr
         assert total > 0.1
 
 
+def _return_mapping(F: np.ndarray, mat: MaterialConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The constitutive update by the book, on numpy's SVD: von Mises in Hencky strain (σ
+    clamped at 0.05, the 1e-8 regularisation), then fixed-corotated Kirchhoff stress."""
+    U, s, Vt = np.linalg.svd(F)
+    eps = np.log(np.maximum(s, 0.05))
+    dev = eps - eps.mean()
+    norm = np.sqrt(dev @ dev + 1e-8)
+    d_gamma = norm - mat.yield_stress / (2 * mat.mu)
+    F_new = F if d_gamma <= 0 else U @ np.diag(np.exp(eps - d_gamma / norm * dev)) @ Vt
+    J = np.linalg.det(F_new)
+    return F_new, 2 * mat.mu * (F_new - U @ Vt) @ F_new.T + mat.lam * J * (J - 1) * np.eye(2)
+
+
+def test_the_svd_free_constitutive_update_is_the_return_mapping() -> None:
+    """The 2D forward kernels skip the SVD (closed-form polar factor and singular values): on
+    stretches from elastic to far beyond yield, compressed to the 0.05 clamp, and inverted, they
+    give the textbook return mapping and stress."""
+    mat = MaterialConfig()
+    mpm = CuttingSim(
+        SimConfig(dx=0.01, stiffness_scale=1.0, precision="f64", max_actions=2, material=mat)
+    ).mpm
+    rng = np.random.default_rng(0)
+
+    def rotation(a: float) -> np.ndarray:
+        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    sigmas = np.exp(rng.uniform(-3.5, 1.0, (400, 2)))
+    sigmas[:100] = 1 + rng.uniform(-0.04, 0.04, (100, 2))  # elastic
+    sigmas[-50:, 1] *= -1  # inverted
+    F = np.stack(
+        [
+            rotation(a) @ np.diag(s) @ rotation(b)
+            for s, a, b in zip(sigmas, *rng.uniform(0, 6.3, (2, 400)), strict=True)
+        ]
+    )
+    F_new, stress = np.zeros_like(F), np.zeros_like(F)
+    mpm.material_update(len(F), F, F_new, stress)
+    expected = [_return_mapping(f, mat) for f in F]
+    yielded = sum(not np.array_equal(e[0], f) for e, f in zip(expected, F, strict=True))
+    assert 200 < yielded < 300
+    for (f_ref, s_ref), f, s in zip(expected, F_new, stress, strict=True):
+        np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(s, s_ref, rtol=1e-8, atol=1e-8 * mat.mu)
+
+
 def test_straight_cut_reaches_the_board_and_stays_open() -> None:
     """Behind the blade the slit stays open (quick preset: a blade 6 cells thick).
 

@@ -3,6 +3,7 @@
 One substep reads top to bottom as the physics does (Hu et al. 2018, MLS-MPM):
     trial F = (I + dt·C)·F  →  SVD  →  return mapping + stress, P2G  →  grid update
     (gravity, board, clamp, core, knife; work done by the knife)  →  G2P.
+In 2D the forward kernels need no SVD but for inverted particles (`material`).
 Everything has a frame axis over one checkpoint chunk (`x[f, p]`, `grid_m[f, b, i, j]`;
 kernels read frame f and write f + 1, never in place) so Taichi autodiff stays legal and the
 backward pass, after recomputing the chunk from its checkpoint, runs per substep one
@@ -28,6 +29,7 @@ P_DT, P_MU, P_LAM, P_YIELD, P_VOL, P_MASS, P_GRAVITY = range(7)
 P_FRICTION_BOARD, P_FRICTION_CORE, P_FRICTION_SUPPORT, P_FRICTION_KNIFE = range(7, 11)
 P_BOARD_Y, P_SUPPORT_X, P_MASS_EPS = range(11, 14)
 P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN = range(14, 18)
+P_YIELD_RATIO = 18  # σ₁/σ₂ beyond which a 2D particle yields (`material`)
 N_PARAMS = 20
 
 
@@ -128,6 +130,9 @@ def _make_class(ti: Any) -> type:
                 support_x,
                 1e-3 * vol * mat.density,
             ]
+            # |ln(σ₁/σ₂)|/√2 regularised by 1e-8 beyond τ_y/2μ (`elastoplastic`'s yield test)
+            threshold = (mat.yield_stress / (2.0 * mat.mu)) ** 2 - 1e-8
+            values[P_YIELD_RATIO] = np.exp(min(np.sqrt(2.0 * max(threshold, 0.0)), 80.0))  # 80: never
             k = c.knife
             values[[P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN]] = [
                 k.half_width,
@@ -162,10 +167,11 @@ def _make_class(ti: Any) -> type:
 
             When nothing yields F passes through untouched, so the SVD only enters through R.
             `differentiable` takes the branch-free form `substep_ad`'s adjoint needs; the
-            fused kernel, never differentiated by Taichi, branches, so a gradient pass's forward
-            values equal a plain rollout's to the bit (its adjoint sees them to round-off).
+            fused kernel, never differentiated by Taichi, branches (`material`) and runs the same
+            arithmetic whether it stores the SVD or not, so a gradient pass's forward values
+            equal a plain rollout's to the bit (its adjoint sees them to round-off).
             """
-            mu, lam, tau_y = self.prm[P_MU], self.prm[P_LAM], self.prm[P_YIELD]
+            mu, tau_y = self.prm[P_MU], self.prm[P_YIELD]
             sig_c = ti.max(sig, 0.05)  # guards log and the SVD gradient against collapsed cells
             eps = ti.log(sig_c)
             eps_hat = eps - eps.sum() / self.dim
@@ -181,12 +187,55 @@ def _make_class(ti: Any) -> type:
             else:
                 if d_gamma > 0.0:  # forward only: most particles do not yield, skip the projection
                     F_new = U @ self.diag(ti.exp(eps - d_gamma / eps_norm * eps_hat)) @ V.transpose()
-            R = U @ V.transpose()
-            J = F_new.determinant()
-            stress = 2.0 * mu * (F_new - R) @ F_new.transpose() + ti.Matrix.identity(
+            return F_new, self.kirchhoff(F_new, U @ V.transpose())
+
+        @ti.func
+        def kirchhoff(self, F, R):
+            """Fixed-corotated Kirchhoff stress 2μ(F − R)Fᵀ + λJ(J − 1)I, R the rotation of F."""
+            J = F.determinant()
+            return 2.0 * self.prm[P_MU] * (F - R) @ F.transpose() + ti.Matrix.identity(
                 self.real, self.dim
-            ) * lam * J * (J - 1.0)
+            ) * self.prm[P_LAM] * J * (J - 1.0)
+
+        @ti.func
+        def material(self, F_tmp):
+            """The forward-only constitutive update, `elastoplastic`'s physics. In 2D a particle
+            that keeps its orientation (det F > 0), nearly all of them, needs no SVD. With
+            q₁ = (a + d)² + (c − b)², q₂ = (a − d)² + (b + c)²: the rotation is the closed-form
+            polar factor R = [[a + d, b − c], [c − b, a + d]]/√q₁ (Taichi's own), the singular
+            values are (√q₁ ± √q₂)/2, and since F = (σ₁ + σ₂)/2·R + (σ₁ − σ₂)/2·Q with
+            Q = U·diag(1, −1)·Vᵀ, the return mapping only replaces σ by the projected
+            exp(ε_new) in that sum. The SVD was about a third of a forward substep."""
+            F_new, stress = F_tmp, ti.Matrix.zero(self.real, self.dim, self.dim)
+            if ti.static(self.dim == 2):
+                a, b, c, d = F_tmp[0, 0], F_tmp[0, 1], F_tmp[1, 0], F_tmp[1, 1]
+                if a * d - b * c > 0.0:
+                    r1 = ti.sqrt((a + d) ** 2 + (c - b) ** 2)  # σ₁ + σ₂
+                    r2 = ti.sqrt((a - d) ** 2 + (b + c) ** 2)  # σ₁ − σ₂
+                    R = ti.Matrix([[a + d, b - c], [c - b, a + d]]) / r1
+                    s1, s2 = ti.max(0.5 * (r1 + r2), 0.05), ti.max(0.5 * (r1 - r2), 0.05)
+                    # yield: the deviatoric Hencky strain's norm |ln(σ₁/σ₂)|/√2 (regularised as in
+                    # `elastoplastic`) beyond τ_y/2μ, i.e. σ₁/σ₂ beyond the precomputed ratio
+                    if s1 > self.prm[P_YIELD_RATIO] * s2:
+                        e1, e2 = ti.log(s1), ti.log(s2)
+                        half = 0.5 * (e1 - e2)  # ε̂ = (half, −half)
+                        norm = ti.sqrt(2.0 * half * half + 1e-8)
+                        shrink = ti.max(norm - self.prm[P_YIELD] / (2.0 * self.prm[P_MU]), 0.0) / norm
+                        p1, p2 = ti.exp(e1 - shrink * half), ti.exp(e2 + shrink * half)
+                        Q = (2.0 * F_tmp - r1 * R) / r2
+                        F_new = 0.5 * (p1 + p2) * R + 0.5 * (p1 - p2) * Q
+                    stress = self.kirchhoff(F_new, R)
+                else:
+                    F_new, stress = self.svd_material(F_tmp)
+            else:
+                F_new, stress = self.svd_material(F_tmp)
             return F_new, stress
+
+        @ti.func
+        def svd_material(self, F_tmp):
+            U, S, V = ti.svd(F_tmp, self.real)
+            sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
+            return self.elastoplastic(F_tmp, U, sig, V, False)
 
         @ti.func
         def lift(self, v2):
@@ -251,10 +300,9 @@ def _make_class(ti: Any) -> type:
         # Loop bodies are funcs so the differentiable kernels (one phase each) and the fused
         # forward-only kernel run the same physics.
         @ti.func
-        def p2g_particle(self, f, p, F_tmp, U, sig, V, differentiable: ti.template()):
+        def p2g_particle(self, f, p, F_new, stress):
             b = self.scene_of[p]
             base, fx, w = self.stencil(self.x[f, p])
-            F_new, stress = self.elastoplastic(F_tmp, U, sig, V, differentiable)
             self.F[(f + 1) % self.frames, p] = F_new
             mass = self.prm[P_MASS]
             affine = -self.prm[P_DT] * self.prm[P_VOL] * 4.0 * self.inv_dx**2 * stress + mass * self.C[f, p]
@@ -343,7 +391,10 @@ def _make_class(ti: Any) -> type:
             on purpose: Taichi's autodiff refuses loops that come from an inlined func."""
             ti.loop_config(serialize=self.serial)
             for p in range(n):
-                self.p2g_particle(f, p, self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p], True)
+                F_new, stress = self.elastoplastic(
+                    self.F_tmp[f, p], self.U[f, p], self.sig[f, p], self.V[f, p], True
+                )
+                self.p2g_particle(f, p, F_new, stress)
             ti.loop_config(serialize=self.serial)
             for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
                 self.grid_node(f, g, s, J)
@@ -387,14 +438,14 @@ def _make_class(ti: Any) -> type:
                     if self.active[b]:
                         eye = ti.Matrix.identity(self.real, self.dim)
                         F_tmp = (eye + self.prm[P_DT] * self.C[f, p]) @ self.F[f, p]
-                        U, S, V = ti.svd(F_tmp, self.real)
-                        sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
                         if ti.static(store):
+                            U, S, V = ti.svd(F_tmp, self.real)
                             self.F_tmp[f, p] = F_tmp
                             self.U[f, p] = U
-                            self.sig[f, p] = sig
+                            self.sig[f, p] = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
                             self.V[f, p] = V
-                        self.p2g_particle(f, p, F_tmp, U, sig, V, False)
+                        F_new, stress = self.material(F_tmp)
+                        self.p2g_particle(f, p, F_new, stress)
                     else:
                         self.F[nf, p] = self.F[f, p]
             if ti.static(top):
@@ -485,9 +536,7 @@ def _make_class(ti: Any) -> type:
                 F_tmp = ti.Matrix(
                     [[F_in[p, i, j] for j in ti.static(range(self.dim))] for i in ti.static(range(self.dim))]
                 )
-                U, S, V = ti.svd(F_tmp, self.real)
-                sig = ti.Vector([S[d, d] for d in ti.static(range(self.dim))])
-                F_new, stress = self.elastoplastic(F_tmp, U, sig, V, False)
+                F_new, stress = self.material(F_tmp)
                 for i, j in ti.static(ti.ndrange(self.dim, self.dim)):
                     F_out[p, i, j] = F_new[i, j]
                     stress_out[p, i, j] = stress[i, j]
