@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -28,6 +29,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from ninja_cli.cli import sensor as cli_sensor
 from ninja_cli.errors import ConfigError, InputFileError, NinjaError
 from ninja_cli.hardware import protocol
 from ninja_cli.hardware.calibration import load_config, tomllib  # tomli on Python 3.10
@@ -1009,7 +1011,17 @@ class AfterRegister:
         self.inner.close()
 
 
-def test_calibrate_records_phases_and_writes_the_threshold(cli, tmp_path: Path) -> None:
+@dataclasses.dataclass(frozen=True)
+class PatientConfig(SensorConfig):
+    """A 5 s watchdog: a server thread in the test's own process can be starved past the real
+    0.2 s under CI load (it was, once: "sensor silent for 247 ms"), which is not what a test of
+    the calibration's phases checks."""
+
+    watchdog_s: float = 5.0
+
+
+def test_calibrate_records_phases_and_writes_the_threshold(cli, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(cli_sensor, "SensorConfig", PatientConfig)
     rng = np.random.default_rng(0)
     t = np.arange(0, 3.0, 1 / 200)
     level = np.where(t < 0.45, 0, np.where(t < 1.2, 100_000, 600_000)) + 550_000
