@@ -4,12 +4,15 @@ stores and loads as an SB3 one does."""
 
 from __future__ import annotations
 
+import tempfile
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.sac.policies import SACPolicy
 
 from ninja_cli.learning.rl.networks import (
@@ -67,6 +70,7 @@ def _moved(model: SAC, steps: int) -> dict[str, torch.Tensor]:
 
 def test_lean_updates_equal_sb3s_to_rounding() -> None:
     sb3, lean = _model(SAC), _model(LeanSAC)
+    sb3.set_logger(Logger(folder=None, output_formats=[]))  # no SB3-<time> folder in $TMPDIR
     for m in (sb3, lean):
         m.learn(100)  # random actions only: fills the buffer, no update yet
     np.testing.assert_array_equal(sb3.replay_buffer.observations, lean.replay_buffer.observations)
@@ -165,3 +169,14 @@ def test_the_policy_mode_is_not_switched_where_no_layer_depends_on_it() -> None:
         learnt.append(model.policy.state_dict())
     for name, value in learnt[0].items():
         assert torch.equal(value, learnt[1][name]), name
+
+
+def test_learning_leaves_no_log_folder_behind(tmp_path, monkeypatch) -> None:
+    """SB3's default logger makes an empty $TMPDIR/SB3-<time> at every `learn` (90 had piled
+    up on the development machine); LeanSAC without TensorBoard logs to memory only."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    for cls, leaves in ((SAC, 1), (LeanSAC, 0)):
+        for folder in tmp_path.iterdir():
+            folder.rmdir()
+        _model(cls).learn(110)
+        assert len(list(tmp_path.iterdir())) == leaves, cls.__name__

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
 
@@ -48,6 +49,9 @@ class LeanSAC(SAC):
             raise ValueError(
                 "LeanSAC covers SAC without gSDE or BatchNorm, with its own encoders and a learned entropy coefficient"
             )
+        if self.tensorboard_log is None:
+            # SB3's default logger makes an empty folder, $TMPDIR/SB3-<time>, at every `learn`
+            self.set_logger(Logger(folder=None, output_formats=[]))
 
     def _setup_model(self) -> None:
         super()._setup_model()
