@@ -10,7 +10,7 @@ with fewer or more methods, only does what is missing.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -166,11 +166,13 @@ def part_key(method: str, models: Models, core: int) -> str:
     return f"{method}-{models.key(method)}-{core:05d}"
 
 
-def _models(store: Store, request: EvaluationRequest) -> tuple[Dataset, CoreSet, dict, Models]:
+def _models(
+    store: Store, request: EvaluationRequest, given: Mapping[str, Dataset] | None = None
+) -> tuple[Dataset, CoreSet, dict, Models]:
     cores_ds = store.open(request.cores, expect_kind="cores", verify=True)
     cores = CoreSet(cores_ds)
     per_split = select_cores(cores, request.splits, request.limit)
-    models = resolve_models(store, request.methods, request.estimator, request.policy, cores.image)
+    models = resolve_models(store, request.methods, request.estimator, request.policy, cores.image, given)
     return cores_ds, cores, per_split, models
 
 
@@ -233,14 +235,21 @@ def _plan(
     return _Plan(models, per_split, indices, batch, run_dir, jobs, resumed)
 
 
-def run_ahead(store: Store, request: EvaluationRequest, settings: RunSettings) -> Iterator[tuple[int, int]]:
+def run_ahead(
+    store: Store,
+    request: EvaluationRequest,
+    settings: RunSettings,
+    policies: Mapping[str, Dataset] | None = None,
+) -> Iterator[tuple[int, int]]:
     """Run the pending episodes of `request` in this process, one job at a time, and save them
     in the run area `run` resumes from; yields (episodes done, episodes pending) after each job,
     so the caller can stop between jobs. `settings` must be those `run` will get: they decide
     the jobs' batches and torch threads, so these episodes are the ones `run` would make.
-    Nothing is committed."""
+    `policies`: method → the policy to use instead of the store's newest of its kind, such as
+    one staged but not yet published; its episodes are filed under its content hash, so `run`
+    resumes them once that version is the newest. Nothing is committed."""
     used = resolve(request.precision, "cpu")
-    plan = _plan(store, request, settings, _models(store, request), used)
+    plan = _plan(store, request, settings, _models(store, request, policies), used)
     pending, finished = sum(len(job["core_indices"]) for job in plan.jobs), 0
     for job in plan.jobs:
         for arrays, meta in run_job(**job):

@@ -17,7 +17,8 @@ thread each (`_take_policies`): this one after the demos, the other after the RL
 adaptive one waits for the RL and non-adaptive policies only to commit. Run one after another,
 the second core idled through the RL stage and most of the estimator's (a second torch thread
 gains little on these networks, docs/benchmarks.md). The wait for RL's commit can be filled
-with evaluation episodes (`EvaluateAhead`).
+with evaluation episodes (`EvaluateAhead`), RoboNinja's among them: the adaptive policy waits
+written and hashed, only not yet published, and its episodes are filed under its content hash.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from ninja_cli.datasets.coreset import CoreSet
 from ninja_cli.datasets.demos import DemoSet
 from ninja_cli.datasets.models import check_same_resolution, image_of
 from ninja_cli.errors import NinjaError
+from ninja_cli.store import Dataset
 from stages import (
     Progress,
     augment_tolerance,
@@ -87,7 +89,8 @@ SPLITS = ["eval", "ood"]  # `roboninja evaluate`'s default --split
 class _Ahead:
     """The idle work of an `EvaluateAhead`: each call runs one evaluation job, if one is ready,
     and says whether it did. Greedy needs the estimator; the non-adaptive policy and NN (on its
-    demos) the non-adaptive commit; RoboNinja and RL come after the wait this fills."""
+    demos) the non-adaptive commit; RoboNinja its policy, which the wait this fills holds staged
+    (`policies`); RL's episodes come after that wait."""
 
     def __init__(
         self,
@@ -101,6 +104,7 @@ class _Ahead:
     ) -> None:
         self.store, self.cores_ref, self.preset, self.precision = store, cores_ref, preset, precision
         self.ahead, self.done, self.on_step = ahead, done, on_step
+        self.policies: dict[str, Dataset] = {}  # method → a policy not yet published
         self.jobs: Iterator[None] | None = None
         self.episodes = 0
         self.error: str | None = None
@@ -120,7 +124,7 @@ class _Ahead:
                     limit=presets.evaluation_cores(env, self.preset),
                 )
                 before = self.episodes
-                for finished, pending in evaluate.run_ahead(self.store, request, settings):
+                for finished, pending in evaluate.run_ahead(self.store, request, settings, self.policies):
                     self.episodes = before + finished
                     if self.on_step:
                         self.on_step(f"evaluate ahead ({env}, {rule})", finished, pending)
@@ -131,7 +135,7 @@ class _Ahead:
             return False
         if self.jobs is None:
             ready = ["non_adaptive", "nn"] if self.done.get("non_adaptive") else []
-            self.jobs = self._jobs(["greedy", *ready])
+            self.jobs = self._jobs(["greedy", *ready, *self.policies])
         try:
             return next(self.jobs, False) is None
         except Exception as e:  # running ahead only saves time: the policies must still commit
@@ -164,7 +168,7 @@ def policy_job(
     device: str,
     tensorboard: Path | None,
     progress,
-    before_commit: Callable[[], None] | None = None,
+    before_commit: Callable[[Dataset], None] | None = None,
 ) -> StageRow:
     """Train (or reuse) one policy and return its row (RL on one torch thread, `train_rl.CPU_THREADS`);
     `before_commit`: see `train_policy.run`."""
@@ -321,17 +325,23 @@ def _take_policies(
     job: dict,
     progress,
     threads: int,
-    idle: Callable[[], bool] | None = None,
+    idle: _Ahead | None = None,
 ) -> list[StageRow]:
     """Train the supervised policies taken from `jobs` (`(kind, data_ref)`, until a None) on
     `threads` torch threads. Both processes run this, so a policy starts on whichever core is
     free first; the adaptive one commits only after the RL and non-adaptive ones did, and
-    `idle` (`_Ahead`) fills that wait."""
+    `idle` fills that wait, RoboNinja's episodes on the staged adaptive policy among its jobs."""
     torch.set_num_threads(threads)
+
+    def wait(staged: Dataset) -> None:
+        if idle is not None:
+            idle.policies["roboninja"] = staged
+        _wait_committed(done, ("rl", "non_adaptive"), idle)
+
     rows = []
     while (task := jobs.get()) is not None:
         kind, data_ref = task
-        last = (lambda: _wait_committed(done, ("rl", "non_adaptive"), idle)) if kind == "adaptive" else None
+        last = wait if kind == "adaptive" else None
         with _recorded(done, kind):
             rows.append(
                 policy_job(

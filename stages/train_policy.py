@@ -26,7 +26,7 @@ from ninja_cli.learning.nets.precision import Precision, described
 from ninja_cli.learning.nets.tensorboard import training_log
 from ninja_cli.learning.nets.training import fit, resolved
 from ninja_cli.learning.settings import PolicySettings
-from ninja_cli.store import Store, writer
+from ninja_cli.store import Dataset, Store, writer
 from ninja_cli.store.refs import Ref
 from ninja_cli.store.runs import RunDir
 from ninja_cli.store.store import find_matching
@@ -53,10 +53,11 @@ def run(
     resume: bool = True,
     tensorboard: Path | None = None,
     on_step: Progress | None = None,
-    before_commit: Callable[[], None] | None = None,
+    before_commit: Callable[[Dataset], None] | None = None,
 ) -> PolicySummary:
-    """`before_commit` runs between training and the commit: `roboninja train` waits there for
-    the RL baseline, so the adaptive policy trains beside it and still commits last."""
+    """`before_commit(staged)` runs between writing the version and publishing it
+    (`commit.writer`'s `before_publish`): `roboninja train` waits there for the RL baseline, so
+    the adaptive policy trains beside it and still commits last, and evaluates `staged` meanwhile."""
     t0 = time.perf_counter()
     requested = settings.train.precision
     settings = dataclasses.replace(settings, train=resolved(settings.train, device))
@@ -124,9 +125,9 @@ def run(
             if cores.indices(split)
         }
         log.hparams({"kind": kind, **params}, validation)
-    if before_commit is not None:
-        before_commit()
-    with writer(store, "policy", stage=STAGE, params=params, parents=[data_ds]) as w:
+    with writer(
+        store, "policy", stage=STAGE, params=params, parents=[data_ds], before_publish=before_commit
+    ) as w:
         write_weights(w, net.cpu())
         w.array("history/train_loss", np.asarray(history.train_loss, np.float64))
         w.array("history/val_loss", np.asarray(history.val_loss, np.float64))

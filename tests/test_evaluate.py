@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -288,6 +289,52 @@ def test_imported_cores_are_evaluated_as_the_custom_split(cli, store: Store, tmp
         store.root,
     )
     assert set(out["table"]) == {"greedy", "nn"} and out["table"]["nn"]["custom"]["episodes"] == 1
+
+
+def test_roboninja_runs_ahead_on_its_staged_policy_and_evaluate_resumes_it(
+    store: Store, cli, tmp_path: Path
+) -> None:
+    """`roboninja train` holds the adaptive policy written but unpublished while it waits for RL
+    (`before_publish`); `_Ahead` runs RoboNinja's episodes on that staged version, and once it is
+    published and `policy@latest`, evaluate resumes them to a fresh evaluation's table, to the bit."""
+    from ninja_cli.datasets.models import load_network
+    from ninja_cli.store.store import STAGED
+    from stages import train as training
+
+    adaptive = store.newest("policy", kind="adaptive")
+    assert adaptive is not None
+    net = load_network(adaptive)
+    with torch.no_grad():  # a policy no committed version is: its episodes cannot come from one
+        next(net.parameters()).mul_(1.01)
+    ahead = training.EvaluateAhead(("geometric",), ("tip",), workers=2)
+    idle = training._Ahead(
+        store, "cores@latest", Preset.tiny, Precision.fp32, ahead, {"estimator": True}, None
+    )
+    staged_hashes = []
+
+    def before_publish(staged) -> None:
+        assert staged.version == STAGED and store.newest("policy", kind="adaptive") == adaptive
+        idle.policies["roboninja"] = staged
+        while idle():
+            pass
+        staged_hashes.append(staged.content_hash)
+
+    user_attrs = {k: adaptive.attrs[k] for k in ("image", "kind", "scene", "validation", "training")}
+    with writer(store, "policy", stage="test", params={}, before_publish=before_publish) as w:
+        write_weights(w, net)
+        w.array("history/train_loss", np.zeros(1))
+        w.array("history/val_loss", np.zeros(1))
+        w.attrs.update(user_attrs)
+    assert w.dataset is not None and staged_hashes == [w.dataset.content_hash]
+    assert idle.error is None and idle.episodes > 0
+    twin = tmp_path / "twin"
+    shutil.copytree(store.root, twin, ignore=shutil.ignore_patterns(RUNS_DIR))
+    args = ("evaluate", *GEOMETRIC, "--collision", "tip", "--methods", "roboninja,greedy", "--workers", "2")
+    resumed = cli.json(*args, "--precision", "fp32", "--data-dir", store.root)
+    fresh = cli.json(*args, "--precision", "fp32", "--data-dir", twin)
+    assert resumed["models"]["roboninja"] == w.dataset.ref
+    assert resumed["resumed"] == idle.episodes == resumed["episodes"] and fresh["resumed"] == 0
+    assert resumed["table"] == fresh["table"]
 
 
 def test_episodes_run_ahead_are_resumed_to_the_same_table(store: Store, cli, tmp_path: Path) -> None:

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,9 +60,16 @@ def latest_policy(store: Store, kind: str) -> Dataset | None:
 
 
 def resolve_models(
-    store: Store, methods: list[str], estimator_ref: str, policy_ref: str | None, image_of_cores
+    store: Store,
+    methods: list[str],
+    estimator_ref: str,
+    policy_ref: str | None,
+    image_of_cores,
+    given: Mapping[str, Dataset] | None = None,
 ) -> Models:
-    """Open every model the methods need; one-line errors for missing or mismatched ones."""
+    """Open every model the methods need; one-line errors for missing or mismatched ones.
+    `given`: method → a policy to use instead of looking one up (a version not yet published,
+    `commit.writer`'s `before_publish`)."""
     if policy_ref and "roboninja" not in methods:
         raise NinjaError(
             f"--policy {policy_ref} is the roboninja method's policy, and --methods has no roboninja "
@@ -76,7 +83,11 @@ def resolve_models(
         if method not in POLICY_KINDS:
             continue
         kind = POLICY_KINDS[method]
-        if method == "roboninja" and policy_ref:
+        if given and method in given:
+            ds = given[method]
+            if ds.attrs.get("kind") != kind:
+                raise NinjaError(f"{ds.ref} is a {ds.attrs.get('kind')} policy; {method} needs a {kind} one")
+        elif method == "roboninja" and policy_ref:
             ds = store.open(policy_ref, expect_kind="policy")
             if ds.attrs.get("kind") != "adaptive":
                 raise NinjaError(

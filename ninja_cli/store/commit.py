@@ -17,7 +17,7 @@ import shutil
 import socket
 import stat
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,7 @@ from ninja_cli.errors import StoreError
 from ninja_cli.store.attrs import json_safe
 from ninja_cli.store.hashing import build_manifest, manifest_hash
 from ninja_cli.store.schemas import schema_for, validate_group
-from ninja_cli.store.store import Dataset, Store, open_version_group
+from ninja_cli.store.store import STAGED, Dataset, Store, open_version_group
 
 STAGING_DIR = ".staging"
 LOCK_FILE = ".lock"
@@ -142,10 +142,14 @@ def writer(
     stage: str,
     params: dict[str, Any],
     parents: Sequence[Dataset] = (),
+    before_publish: Callable[[Dataset], None] | None = None,
 ) -> Iterator[DatasetWriter]:
     """Stage a new version of `kind`; on clean exit validate, hash and publish it atomically.
 
-    On an exception the staging folder is removed and nothing becomes visible.
+    On an exception the staging folder is removed and nothing becomes visible. `before_publish`
+    gets the version as it will be published (hashed, frozen, readable; `STAGED` as its number)
+    and may wait or raise: `roboninja train` holds the adaptive policy there until the other
+    policies are committed, and evaluates it meanwhile.
     """
     schema = schema_for(kind)
     try:
@@ -178,6 +182,9 @@ def writer(
         )
         zarr.consolidate_metadata(str(staging), zarr_format=2)
         _fsync_tree_and_freeze(staging)
+        if before_publish is not None:
+            staged = open_version_group(staging, kind, f"{kind} (staged)")
+            before_publish(Dataset(kind, STAGED, staging, staged))
         version = _publish(staging, store.root / kind, store, kind)
     finally:
         if staging.exists():

@@ -21,11 +21,13 @@ from ninja_cli.store.refs import KIND_RE, Ref, parse_ref
 from ninja_cli.store.schemas import schema_for, validate_group
 
 _VERSION_DIR = re.compile(r"^v([1-9][0-9]*)$")
+STAGED = 0  # the version of a Dataset read in its staging folder, before it has a number
 
 
 @dataclass(frozen=True)
 class Dataset:
-    """One committed, schema-checked dataset version, open read-only."""
+    """One committed, schema-checked dataset version, open read-only (or, with version
+    `STAGED`, one hashed and frozen but not yet published: `commit.writer`'s `before_publish`)."""
 
     kind: str
     version: int
@@ -34,7 +36,7 @@ class Dataset:
 
     @property
     def ref(self) -> str:
-        return f"{self.kind}@v{self.version}"
+        return f"{self.kind} (staged)" if self.version == STAGED else f"{self.kind}@v{self.version}"
 
     @property
     def attrs(self) -> dict[str, Any]:
@@ -46,6 +48,8 @@ class Dataset:
 
     def as_parent(self) -> dict[str, Any]:
         """How a child dataset records this one in its `parents` attribute."""
+        if self.version == STAGED:
+            raise StoreError(f"{self.ref} is not published yet: nothing can record it as a parent")
         return {"kind": self.kind, "version": self.version, "hash": self.content_hash}
 
 
