@@ -68,6 +68,7 @@ class TrainSummary:
     stages: list[StageRow] = field(default_factory=list)
     seconds: float = 0.0
     ahead_episodes: int = 0  # evaluation episodes run while waiting for the other chain
+    ahead_idle_s: float = 0.0  # of that wait, the time with nothing left to run ahead
     notes: list[str] = field(default_factory=list)
 
 
@@ -107,6 +108,7 @@ class _Ahead:
         self.policies: dict[str, Dataset] = {}  # method → a policy not yet published
         self.jobs: Iterator[None] | None = None
         self.episodes = 0
+        self.idle_s = 0.0  # waited with nothing to run
         self.error: str | None = None
 
     def _jobs(self, methods: list[str]) -> Iterator[None]:
@@ -307,16 +309,20 @@ WAIT_POLL_S = 1.0
 
 def _wait_committed(
     done: Mapping[str, bool], kinds: tuple[str, ...], idle: Callable[[], bool] | None = None
-) -> None:
+) -> float:
     """Block until every job in `kinds` has ended; an error if one failed, so the adaptive
     policy (`policy@latest`) is never committed before a policy that a rerun would still train.
-    `idle()` is called meanwhile: work that fills the wait, True while it found some."""
+    `idle()` is called meanwhile: work that fills the wait, True while it found some. Returns
+    the seconds slept for want of such work."""
+    slept = 0.0
     while not all(k in done for k in kinds):
         if idle is None or not idle():
             time.sleep(WAIT_POLL_S)
+            slept += WAIT_POLL_S
     failed = [k for k in kinds if not done[k]]
     if failed:
         raise NinjaError(f"the {', '.join(failed)} policy failed, so the adaptive one is not committed")
+    return slept
 
 
 def _take_policies(
@@ -336,7 +342,9 @@ def _take_policies(
     def wait(staged: Dataset) -> None:
         if idle is not None:
             idle.policies["roboninja"] = staged
-        _wait_committed(done, ("rl", "non_adaptive"), idle)
+        slept = _wait_committed(done, ("rl", "non_adaptive"), idle)
+        if idle is not None:
+            idle.idle_s += slept
 
     rows = []
     while (task := jobs.get()) is not None:
@@ -474,7 +482,7 @@ def run(
         non_adaptive = policies["train-policy non_adaptive"]
         adaptive = policies["train-policy adaptive"]
         if idle is not None:
-            summary.ahead_episodes = idle.episodes
+            summary.ahead_episodes, summary.ahead_idle_s = idle.episodes, idle.idle_s
             summary.notes += [idle.error] if idle.error else []
     else:
         if ahead is not None:  # one process runs every stage: it never waits for another

@@ -129,7 +129,8 @@ def train(
     out.print(f"{summary.cores} → deployable models in {summary.seconds:.0f} s")
     if ahead is not None:
         out.print(
-            f"evaluation episodes run ahead: {summary.ahead_episodes} (`roboninja evaluate` resumes them)"
+            f"evaluation episodes run ahead: {summary.ahead_episodes} (`roboninja evaluate` resumes"
+            f" them); {summary.ahead_idle_s:.0f} s of the wait found none left to run"
         )
     for note in summary.notes:
         out.print(note)
