@@ -81,8 +81,10 @@ def rollout_contacts(
     history = collections.deque([pose.copy()], maxlen=LOOP.retract_steps + 1)
     contacts = np.zeros(b, int)
     done = np.zeros(b, bool)
-    found: list[list[np.ndarray]] = [[] for _ in range(n)]
+    hits_xy: list[np.ndarray] = []  # per move, the contacts in lane order, and their cores
+    hits_core: list[np.ndarray] = []
     lane = np.arange(b)
+    learn = np.arange(-LEARN_ROWS, LEARN_ROWS + 1)
     for _ in range(8 * len(rows)):
         if done.all():
             break
@@ -96,16 +98,28 @@ def rollout_contacts(
         moved = kinematics.step(pose, np.stack([np.zeros(b), travel], 1), step)
         pose = np.where(done[:, None], pose, moved)
         history.append(pose.copy())
-        hit = ~done & shapely.intersects(cores, shapely.points(pose[:, :2]))  # prepared: first
-        for k in np.nonzero(hit)[0]:
-            found[owner[k]].append(pose[k, :2].copy())
-            near = slice(max(j[k] - LEARN_ROWS, 0), j[k] + LEARN_ROWS + 1)
-            estimate[k, near] = np.minimum(estimate[k, near], pose[k, 0])
-            back = history[0][k].copy()
-            pose[k] = back
-            start = row(back[1:2])[0]
-            span = clearance[k, start : start + len(profile)]
-            span += profile[: len(span)]
+        hit = np.zeros(b, bool)  # the tip in or on the core: `intersects` of its point, unbuilt
+        live = np.nonzero(~done)[0]
+        hit[live] = shapely.intersects_xy(cores[live], pose[live, 0], pose[live, 1])
+        k = np.nonzero(hit)[0]  # every lane on its own: each step below is one lane's, vectorized
+        if len(k):
+            hits_xy.append(pose[k, :2].copy())
+            hits_core.append(owner[k])
+            # the estimate learns the contact: its front within LEARN_ROWS rows moves to it
+            near = j[k, None] + learn
+            ok = (near >= 0) & (near < len(rows))
+            at = np.broadcast_to(k[:, None], near.shape)[ok], near[ok]
+            estimate[at] = np.minimum(estimate[at], np.broadcast_to(pose[k, :1], near.shape)[ok])
+            # retract R_dis moves, and raise the clearance from there by the loop's profile
+            pose[k] = history[0][k]
+            span = row(pose[k, 1])[:, None] + np.arange(len(profile))
+            ok = span < len(rows)
+            clearance[np.broadcast_to(k[:, None], span.shape)[ok], span[ok]] += np.broadcast_to(
+                profile, span.shape
+            )[ok]
         contacts += hit
         done |= (pose[:, 1] <= board) | (contacts >= MAX_CONTACTS)
-    return [np.asarray(f, np.float64).reshape(-1, 2) for f in found]
+    xy = np.concatenate(hits_xy) if hits_xy else np.zeros((0, 2))
+    core = np.concatenate(hits_core) if hits_core else np.zeros(0, int)
+    order = np.argsort(core, kind="stable")  # per core, in the order the contacts happened
+    return np.split(xy[order], np.searchsorted(core[order], np.arange(1, n))) if n else []

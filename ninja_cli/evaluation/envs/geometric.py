@@ -66,7 +66,7 @@ def tip_contacts(end: np.ndarray, cores: np.ndarray) -> tuple[np.ndarray, np.nda
     """(collision (B,) bool, contact (B, 2)) by the paper's rule: the tip at the end pose is in
     or on the core polygon (B,), and the contact is the tip."""
     tips = np.asarray(end, np.float64)[:, :2]
-    hit = shapely.intersects(shapely.points(tips), cores)
+    hit = shapely.intersects_xy(cores, tips[:, 0], tips[:, 1])  # `intersects` without building points
     return hit, np.where(hit[:, None], tips, np.nan)
 
 

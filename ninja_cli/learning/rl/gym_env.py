@@ -143,8 +143,9 @@ class CuttingEnv(gym.Env):
             pose[None], target[None], self.cores[self._core : self._core + 1], self.scene
         )
         cut_before, energy_before = self._cut, self._energy
-        burnt = self.energy.uncapped(pose, target, self.scene) > self.config.energy_limit
-        self._execute(target)
+        energy = self.energy.uncapped(pose, target, self.scene)
+        burnt = energy > self.config.energy_limit
+        self._execute(target, min(energy, self.energy.cap))  # `EnergyModel.move`, computed once
         outcome = ""
         if burnt:
             outcome = "energy"
@@ -173,9 +174,9 @@ class CuttingEnv(gym.Env):
             self._info(outcome),
         )
 
-    def _execute(self, target: np.ndarray) -> None:
-        """One forward move to `target`: it joins the path and costs its energy."""
-        self._energy += self.energy.move(self._path[-1], target, self.scene) / self._energy_unit
+    def _execute(self, target: np.ndarray, energy: float) -> None:
+        """One forward move to `target`: it joins the path and costs `energy` (its `EnergyModel.move`)."""
+        self._energy += energy / self._energy_unit
         self._path.append(target)
         self._moves += 1
 
