@@ -131,39 +131,45 @@ def _return_mapping(F: np.ndarray, mat: MaterialConfig) -> tuple[np.ndarray, np.
     d_gamma = norm - mat.yield_stress / (2 * mat.mu)
     F_new = F if d_gamma <= 0 else U @ np.diag(np.exp(eps - d_gamma / norm * dev)) @ Vt
     J = np.linalg.det(F_new)
-    return F_new, 2 * mat.mu * (F_new - U @ Vt) @ F_new.T + mat.lam * J * (J - 1) * np.eye(2)
+    return F_new, 2 * mat.mu * (F_new - U @ Vt) @ F_new.T + mat.lam * J * (J - 1) * np.eye(len(F))
 
 
-def test_the_svd_free_constitutive_update_is_the_return_mapping() -> None:
-    """The 2D forward kernels skip the SVD (closed-form polar factor and singular values): on
-    stretches from elastic to far beyond yield, compressed to the 0.05 clamp, and inverted, they
-    give the textbook return mapping and stress."""
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_svd_free_constitutive_update_is_the_return_mapping(dim: int) -> None:
+    """The forward kernels skip the SVD (2D: closed-form polar factor and singular values; 3D,
+    elastic particles: eigenvalues of F·Fᵀ and the left stretch): on stretches from elastic to
+    far beyond yield, compressed to the 0.05 clamp, and inverted, they give the textbook return
+    mapping and stress."""
     mat = MaterialConfig()
-    mpm = CuttingSim(
-        SimConfig(dx=0.01, stiffness_scale=1.0, precision="f64", max_actions=2, material=mat)
-    ).mpm
+    config = SimConfig(dim=dim, dx=0.01, stiffness_scale=1.0, precision="f64", max_actions=2, material=mat)
+    mpm = CuttingSim(config).mpm
     rng = np.random.default_rng(0)
 
-    def rotation(a: float) -> np.ndarray:
-        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    def rotation() -> np.ndarray:
+        q, r = np.linalg.qr(rng.normal(size=(dim, dim)))
+        q = q * np.sign(np.diag(r))
+        return q if np.linalg.det(q) > 0 else -q if dim == 3 else q[:, ::-1]
 
-    sigmas = np.exp(rng.uniform(-3.5, 1.0, (400, 2)))
-    sigmas[:100] = 1 + rng.uniform(-0.04, 0.04, (100, 2))  # elastic
+    sigmas = np.exp(rng.uniform(-3.5, 1.0, (400, dim)))
+    sigmas[:120] = 1 + rng.uniform(-0.02, 0.02, (120, dim))  # elastic
+    sigmas[100:120, 1] = sigmas[100:120, 0] * (1 + rng.uniform(-1e-9, 1e-9, 20))  # repeated σ
+    sigmas[120:130] = rng.uniform(0.9, 1.1, (10, 1))  # an isotropic stretch: one eigenvalue
+    direction = np.array([1.0, -1.0, 0.0][:dim]) / np.sqrt(2)
+    sigmas[130:140] = np.exp(np.outer(rng.uniform(0.044, 0.0478, 10), direction))  # near yield
     sigmas[-50:, 1] *= -1  # inverted
-    F = np.stack(
-        [
-            rotation(a) @ np.diag(s) @ rotation(b)
-            for s, a, b in zip(sigmas, *rng.uniform(0, 6.3, (2, 400)), strict=True)
-        ]
-    )
+    F = np.stack([rotation() @ np.diag(s) @ rotation() for s in sigmas])
     F_new, stress = np.zeros_like(F), np.zeros_like(F)
     mpm.material_update(len(F), F, F_new, stress)
-    expected = [_return_mapping(f, mat) for f in F]
-    yielded = sum(not np.array_equal(e[0], f) for e, f in zip(expected, F, strict=True))
-    assert 200 < yielded < 300
-    for (f_ref, s_ref), f, s in zip(expected, F_new, stress, strict=True):
-        np.testing.assert_allclose(f, f_ref, rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(s, s_ref, rtol=1e-8, atol=1e-8 * mat.mu)
+    # Taichi's 3D SVD (the yielding particles') is good to ~2e-8 in f64; in 3D the inverted ones
+    # keep its rotation-variant SVD, which numpy's (σ ≥ 0) does not reproduce
+    tol, rows = (1e-9, 400) if dim == 2 else (1e-7, 350)
+    expected = [_return_mapping(f, mat) for f in F[:rows]]
+    yielded = sum(not np.array_equal(e[0], f) for e, f in zip(expected, F, strict=False))
+    assert 200 < yielded <= 260  # the first 140 stay elastic
+    for k, ((f_ref, s_ref), f, s) in enumerate(zip(expected, F_new, stress, strict=False)):
+        scale = 1e-3 if k < 140 else 1.0  # elastic: F untouched, √b's stress to round-off
+        np.testing.assert_allclose(f, f_ref, rtol=tol, atol=tol * np.abs(f_ref).max())
+        np.testing.assert_allclose(s, s_ref, rtol=1e-8 * scale, atol=1e-8 * scale * mat.mu)
 
 
 def test_straight_cut_reaches_the_board_and_stays_open() -> None:

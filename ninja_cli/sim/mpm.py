@@ -3,7 +3,8 @@
 One substep reads top to bottom as the physics does (Hu et al. 2018, MLS-MPM):
     trial F = (I + dt·C)·F  →  SVD  →  return mapping + stress, P2G  →  grid update
     (gravity, board, clamp, core, knife; work done by the knife)  →  G2P.
-In 2D the forward kernels need no SVD but for inverted particles (`material`).
+The forward kernels need no SVD but for inverted particles, and in 3D yielding ones
+(`material`).
 Everything has a frame axis over one checkpoint chunk (`x[f, p]`, `grid_m[f, b, i, j]`;
 kernels read frame f and write f + 1, never in place) so Taichi autodiff stays legal and the
 backward pass, after recomputing the chunk from its checkpoint, runs per substep one
@@ -16,6 +17,7 @@ Differentiated kernels are branch-free single assignment (`ti.select`, fresh nam
 reassigned under an `if` compiles into silently wrong gradients (machine-notes, trap 1).
 """
 
+import math
 from typing import Any
 
 import numpy as np
@@ -30,7 +32,20 @@ P_FRICTION_BOARD, P_FRICTION_CORE, P_FRICTION_SUPPORT, P_FRICTION_KNIFE = range(
 P_BOARD_Y, P_SUPPORT_X, P_MASS_EPS = range(11, 14)
 P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN = range(14, 18)
 P_YIELD_RATIO = 18  # σ₁/σ₂ beyond which a 2D particle yields (`material`)
+P_ELASTIC_3D = 19  # tr(b)/J^⅔ − 3 up to which a 3D particle is surely elastic (`material_3d`)
 N_PARAMS = 20
+
+
+def elastic_bound(threshold: float, a: float = 0.3) -> float:
+    """A bound on Q = tr(b)/J^⅔ − 3 below which a 3D particle cannot yield, for the yield test
+    |ε̂|² > `threshold` on the deviatoric Hencky strain ε̂ (ln σ less its mean). With xᵢ = 2ε̂ᵢ
+    (Σxᵢ = 0), Q = Σ h(xᵢ), h(x) = eˣ − 1 − x ≥ 0. If Q ≤ h(−a), every xᵢ ≥ −a, where
+    h(x) ≥ x²/2 + x³/6 ≥ (3 − a)/6·x²; so |ε̂|² = Σxᵢ²/4 ≤ Q·6/(4(3 − a)), within the threshold
+    when Q ≤ 4(3 − a)/6·threshold. A 0.1% margin covers rounding; a particle above the bound
+    takes the exact test."""
+    if threshold <= 0.0:
+        return -1.0
+    return 0.999 * min(4.0 * (3.0 - a) / 6.0 * threshold, math.exp(-a) - 1.0 + a)
 
 
 def build(config: SimConfig, n_particles_capacity: int, requires_grad: bool) -> Any:
@@ -133,6 +148,7 @@ def _make_class(ti: Any) -> type:
             # |ln(σ₁/σ₂)|/√2 regularised by 1e-8 beyond τ_y/2μ (`elastoplastic`'s yield test)
             threshold = (mat.yield_stress / (2.0 * mat.mu)) ** 2 - 1e-8
             values[P_YIELD_RATIO] = np.exp(min(np.sqrt(2.0 * max(threshold, 0.0)), 80.0))  # 80: never
+            values[P_ELASTIC_3D] = elastic_bound(threshold)
             k = c.knife
             values[[P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN]] = [
                 k.half_width,
@@ -228,8 +244,89 @@ def _make_class(ti: Any) -> type:
                 else:
                     F_new, stress = self.svd_material(F_tmp)
             else:
+                F_new, stress = self.material_3d(F_tmp)
+            return F_new, stress
+
+        @ti.func
+        def material_3d(self, F_tmp):
+            """`material` in 3D, where the SVD was three quarters of a substep. A particle that
+            keeps its orientation and stays elastic needs only the left stretch √b = R·Fᵀ
+            (b = F·Fᵀ), and then 2μ(F − R)Fᵀ = 2μ(b − √b). Cayley–Hamilton gives √b from the
+            invariants i₁, i₂ of the singular values (their sum and pairwise products):
+            √b = (i₁·b + J·I)(b + i₂·I)⁻¹. Most particles are plainly elastic (`elastic_3d`):
+            there i₁, i₂ come from b's invariants by Newton's method; the rest take b's
+            eigenvalues (`sym_eigenvalues`) for the exact yield test, and the SVD if they
+            yield. Inverted particles take the SVD."""
+            F_new, stress = F_tmp, ti.Matrix.zero(self.real, 3, 3)
+            J = F_tmp.determinant()
+            if J > 0.0:
+                b = F_tmp @ F_tmp.transpose()
+                cube = ti.pow(J, 1.0 / 3.0)
+                if b.trace() / (cube * cube) - 3.0 <= self.prm[P_ELASTIC_3D]:
+                    i1, i2 = self.stretch_invariants(b, J, cube)
+                    stress = self.elastic_3d(b, J, i1, i2)
+                else:
+                    s = ti.sqrt(ti.max(self.sym_eigenvalues(b), 0.0))
+                    eps = ti.log(ti.max(s, 0.05))
+                    eps_hat = eps - eps.sum() / 3.0
+                    d_gamma = ti.sqrt(eps_hat.dot(eps_hat) + 1e-8) - self.prm[P_YIELD] / (
+                        2.0 * self.prm[P_MU]
+                    )
+                    if d_gamma > 0.0:
+                        F_new, stress = self.svd_material(F_tmp)
+                    else:
+                        stress = self.elastic_3d(b, J, s.sum(), s[0] * s[1] + s[1] * s[2] + s[2] * s[0])
+            else:
                 F_new, stress = self.svd_material(F_tmp)
             return F_new, stress
+
+        @ti.func
+        def elastic_3d(self, b, J, i1, i2):
+            """Fixed-corotated Kirchhoff stress 2μ(b − √b) + λJ(J − 1)I of an elastic particle."""
+            eye = ti.Matrix.identity(self.real, 3)
+            root_b = (i1 * b + J * eye) @ (b + i2 * eye).inverse()
+            return 2.0 * self.prm[P_MU] * (b - root_b) + eye * self.prm[P_LAM] * J * (J - 1.0)
+
+        @ti.func
+        def stretch_invariants(self, b, J, cube):
+            """i₁ = Σσ and i₂ = Σσᵢσⱼ from b's invariants I₁ = Σσ², I₂ = Σσᵢ²σⱼ² and J = Πσ:
+            i₁² − 2i₂ = I₁ and i₂² − 2J·i₁ = I₂, solved by Newton from the isotropic stretch
+            (3J^⅓, 3J^⅔). `P_ELASTIC_3D` keeps the deviatoric strain small, so the start is
+            within ~1e-3 of the root and each step squares the error."""
+            big1 = b.trace()
+            big2 = 0.5 * (big1 * big1 - (b * b).sum())
+            i1, i2 = 3.0 * cube, 3.0 * cube * cube
+            for _ in ti.static(range(3 if ti.static(self.real == ti.f64) else 2)):
+                g1 = i1 * i1 - 2.0 * i2 - big1
+                g2 = i2 * i2 - 2.0 * J * i1 - big2
+                det = 2.0 * (i1 * i2 - J)  # half the Jacobian's determinant
+                d1, d2 = (i2 * g1 + g2) / det, (J * g1 + i1 * g2) / det
+                i1 -= d1
+                i2 -= d2
+            return i1, i2
+
+        @ti.func
+        def sym_eigenvalues(self, b):
+            """Eigenvalues of a symmetric 3×3 matrix by the trigonometric closed form (Smith
+            1961). Near a repeated eigenvalue the split between the two is ill-conditioned, but
+            `material_3d` uses only symmetric functions of them, which are not."""
+            q = b.trace() / 3.0
+            d = b - q * ti.Matrix.identity(self.real, 3)
+            p2 = (
+                d[0, 0] ** 2
+                + d[1, 1] ** 2
+                + d[2, 2] ** 2
+                + 2.0 * (b[0, 1] ** 2 + b[0, 2] ** 2 + b[1, 2] ** 2)
+            )
+            lam = ti.Vector([q, q, q])
+            if p2 > 0.0:
+                p = ti.sqrt(p2 / 6.0)
+                r = ti.min(ti.max(0.5 * (d / p).determinant(), -1.0), 1.0)
+                phi = ti.acos(r) / 3.0
+                l1 = q + 2.0 * p * ti.cos(phi)
+                l3 = q + 2.0 * p * ti.cos(phi + 2.0 * np.pi / 3.0)
+                lam = ti.Vector([l1, 3.0 * q - l1 - l3, l3])
+            return lam
 
         @ti.func
         def svd_material(self, F_tmp):
