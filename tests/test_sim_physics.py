@@ -7,6 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given
+from hypothesis import strategies as st
 
 from ninja_cli import kinematics, presets
 from ninja_cli.config import CoresConfig, Preset, SceneConfig
@@ -14,6 +16,7 @@ from ninja_cli.errors import NinjaError
 from ninja_cli.geometry.generate import generate_core
 from ninja_cli.sim import trajectories
 from ninja_cli.sim.config import ContactConfig, MaterialConfig, SimConfig
+from ninja_cli.sim.mpm import elastic_bound
 from ninja_cli.sim.simulator import CuttingSim
 
 SCENE = SceneConfig()
@@ -170,6 +173,26 @@ def test_the_svd_free_constitutive_update_is_the_return_mapping(dim: int) -> Non
         scale = 1e-3 if k < 140 else 1.0  # elastic: F untouched, √b's stress to round-off
         np.testing.assert_allclose(f, f_ref, rtol=tol, atol=tol * np.abs(f_ref).max())
         np.testing.assert_allclose(s, s_ref, rtol=1e-8 * scale, atol=1e-8 * scale * mat.mu)
+
+
+@given(
+    st.lists(st.floats(-0.2, 0.2) | st.floats(-3.0, 3.0), min_size=3, max_size=3),
+    st.floats(1e-4, 0.05),
+    st.floats(-2.0, 2.0),
+)
+def test_the_3d_elastic_bound_admits_only_elastic_particles(
+    log_stretch: list[float], threshold: float, volume: float
+) -> None:
+    """`elastic_bound`'s proof, checked: at or below the bound on Q = tr(b)/J^⅔ − 3 the
+    deviatoric Hencky strain is within the yield threshold, whatever the stretch; and the
+    bound is not idle: it admits every particle with half the threshold or less."""
+    eps = np.asarray(log_stretch) + volume
+    dev = eps - eps.mean()
+    q = np.exp(2 * eps).sum() / np.exp(2 * eps.sum() / 3) - 3
+    if q <= elastic_bound(threshold):
+        assert dev @ dev <= threshold
+    if dev @ dev <= 0.5 * threshold:
+        assert q <= elastic_bound(threshold)
 
 
 def test_straight_cut_reaches_the_board_and_stays_open() -> None:
