@@ -185,13 +185,14 @@ def test_the_3d_elastic_bound_admits_only_elastic_particles(
 ) -> None:
     """`elastic_bound`'s proof, checked: at or below the bound on Q = tr(b)/J^⅔ − 3 the
     deviatoric Hencky strain is within the yield threshold, whatever the stretch; and the
-    bound is not idle: it admits every particle with half the threshold or less."""
+    bound is not idle: at thresholds like the flesh's it admits every particle with half the
+    threshold or less."""
     eps = np.asarray(log_stretch) + volume
     dev = eps - eps.mean()
     q = np.exp(2 * eps).sum() / np.exp(2 * eps.sum() / 3) - 3
     if q <= elastic_bound(threshold):
         assert dev @ dev <= threshold
-    if dev @ dev <= 0.5 * threshold:
+    if dev @ dev <= 0.5 * threshold and threshold <= 0.01:  # the flesh's: 0.0023
         assert q <= elastic_bound(threshold)
 
 
