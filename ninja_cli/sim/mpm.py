@@ -32,7 +32,7 @@ P_FRICTION_BOARD, P_FRICTION_CORE, P_FRICTION_SUPPORT, P_FRICTION_KNIFE = range(
 P_BOARD_Y, P_SUPPORT_X, P_MASS_EPS = range(11, 14)
 P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN = range(14, 18)
 P_YIELD_RATIO = 18  # σ₁/σ₂ beyond which a 2D particle yields (`material`)
-P_ELASTIC_3D = 19  # tr(b)/J^⅔ − 3 up to which a 3D particle is surely elastic (`material_3d`)
+P_ELASTIC_3D = 19  # (3 + `elastic_bound`)³: tr(b)³/J² up to which a 3D particle is surely elastic
 N_PARAMS = 20
 
 
@@ -148,7 +148,7 @@ def _make_class(ti: Any) -> type:
             # |ln(σ₁/σ₂)|/√2 regularised by 1e-8 beyond τ_y/2μ (`elastoplastic`'s yield test)
             threshold = (mat.yield_stress / (2.0 * mat.mu)) ** 2 - 1e-8
             values[P_YIELD_RATIO] = np.exp(min(np.sqrt(2.0 * max(threshold, 0.0)), 80.0))  # 80: never
-            values[P_ELASTIC_3D] = elastic_bound(threshold)
+            values[P_ELASTIC_3D] = (3.0 + elastic_bound(threshold)) ** 3  # tr(b)³ ≤ this·J² (`material_3d`)
             k = c.knife
             values[[P_KNIFE_HALF_WIDTH, P_KNIFE_HEIGHT, P_KNIFE_COS, P_KNIFE_SIN]] = [
                 k.half_width,
@@ -253,17 +253,18 @@ def _make_class(ti: Any) -> type:
             keeps its orientation and stays elastic needs only the left stretch √b = R·Fᵀ
             (b = F·Fᵀ), and then 2μ(F − R)Fᵀ = 2μ(b − √b). Cayley–Hamilton gives √b from the
             invariants i₁, i₂ of the singular values (their sum and pairwise products):
-            √b = (i₁·b + J·I)(b + i₂·I)⁻¹. Most particles are plainly elastic (`elastic_3d`):
-            there i₁, i₂ come from b's invariants by Newton's method; the rest take b's
+            √b = ((i₁² − i₂)·b + i₁J·I − b²)/(i₁i₂ − J) (Hoger and Carlson). Most particles are plainly elastic: tr(b)/J^⅔ − 3
+            within `elastic_bound`, tested as tr(b)³ ≤ (3 + bound)³·J² (no root); there i₁, i₂
+            come from b's invariants by Newton's method (`stretch_invariants`); the rest take b's
             eigenvalues (`sym_eigenvalues`) for the exact yield test, and the SVD if they
             yield. Inverted particles take the SVD."""
             F_new, stress = F_tmp, ti.Matrix.zero(self.real, 3, 3)
             J = F_tmp.determinant()
             if J > 0.0:
                 b = F_tmp @ F_tmp.transpose()
-                cube = ti.pow(J, 1.0 / 3.0)
-                if b.trace() / (cube * cube) - 3.0 <= self.prm[P_ELASTIC_3D]:
-                    i1, i2 = self.stretch_invariants(b, J, cube)
+                big1 = b.trace()
+                if big1 * big1 * big1 <= self.prm[P_ELASTIC_3D] * J * J:
+                    i1, i2 = self.stretch_invariants(b, J)
                     stress = self.elastic_3d(b, J, i1, i2)
                 else:
                     s = ti.sqrt(ti.max(self.sym_eigenvalues(b), 0.0))
@@ -284,18 +285,18 @@ def _make_class(ti: Any) -> type:
         def elastic_3d(self, b, J, i1, i2):
             """Fixed-corotated Kirchhoff stress 2μ(b − √b) + λJ(J − 1)I of an elastic particle."""
             eye = ti.Matrix.identity(self.real, 3)
-            root_b = (i1 * b + J * eye) @ (b + i2 * eye).inverse()
+            root_b = ((i1 * i1 - i2) * b + (i1 * J) * eye - b @ b) / (i1 * i2 - J)
             return 2.0 * self.prm[P_MU] * (b - root_b) + eye * self.prm[P_LAM] * J * (J - 1.0)
 
         @ti.func
-        def stretch_invariants(self, b, J, cube):
+        def stretch_invariants(self, b, J):
             """i₁ = Σσ and i₂ = Σσᵢσⱼ from b's invariants I₁ = Σσ², I₂ = Σσᵢ²σⱼ² and J = Πσ:
-            i₁² − 2i₂ = I₁ and i₂² − 2J·i₁ = I₂, solved by Newton from the isotropic stretch
-            (3J^⅓, 3J^⅔). `P_ELASTIC_3D` keeps the deviatoric strain small, so the start is
-            within ~1e-3 of the root and each step squares the error."""
+            i₁² − 2i₂ = I₁ and i₂² − 2J·i₁ = I₂, solved by Newton from (√(3I₁), I₁), the root
+            for an isotropic stretch. `P_ELASTIC_3D` keeps the deviatoric strain small, so the
+            start is within ~1e-3 of the root and each step squares the error."""
             big1 = b.trace()
             big2 = 0.5 * (big1 * big1 - (b * b).sum())
-            i1, i2 = 3.0 * cube, 3.0 * cube * cube
+            i1, i2 = ti.sqrt(3.0 * big1), big1
             for _ in ti.static(range(3 if ti.static(self.real == ti.f64) else 2)):
                 g1 = i1 * i1 - 2.0 * i2 - big1
                 g2 = i2 * i2 - 2.0 * J * i1 - big2
