@@ -414,22 +414,10 @@ def _make_class(ti: Any) -> type:
                 self.grid_m[f, b, base + offset] += wt * mass
 
         @ti.func
-        def knife_trig(self, b, g):
-            """cos and sin of the knife's angle at poses g and g + 1 of scene b."""
-            a0, a1 = self.knife[b, g][2], self.knife[b, g + 1][2]
-            return ti.Vector([ti.cos(a0), ti.sin(a0), ti.cos(a1), ti.sin(a1)])
-
-        @ti.func
-        def grid_node(self, f, g, s, J, trig, forward: ti.template()):
+        def grid_node(self, f, g, s, J):
             """Grid velocity update of node J = (scene, i, j[, k]); empty nodes (about half the
             bounded grid) skip the collider work. The `if` holds no reassigned local, so its
-            adjoint is exact (machine-notes, trap 1). `trig`: `knife_trig` of the node's scene,
-            which the forward kernel computes once per scene and substep, not per node.
-            `forward` (the fused kernel, never differentiated by Taichi) skips the board's, the
-            support's and the core's contact arithmetic where the node is outside them. The same
-            arithmetic: f32 rollouts came out the same to the bit, f64 ones within 1e-13 (the
-            compiler fuses multiply-adds differently around a branch). Skipping the knife's too,
-            beyond the blade's reach, flipped contacts at sdf ≈ 0 (docs/benchmarks.md, session 20)."""
+            adjoint is exact (machine-notes, trap 1)."""
             m = self.grid_m[f, J]
             if m > self.prm[P_MASS_EPS]:
                 dt = self.prm[P_DT]
@@ -442,13 +430,23 @@ def _make_class(ti: Any) -> type:
                 up = ti.Vector.unit(self.dim, 1, self.real)
                 left = -ti.Vector.unit(self.dim, 0, self.real)
                 board_sdf = pos[1] - self.prm[P_BOARD_Y]
-                v1 = self.contact(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0, forward)
+                v1 = collide(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0)
                 support_sdf = self.prm[P_SUPPORT_X] - pos[0]
-                v2 = self.contact(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0, forward)
-                v3 = self.contact(
-                    v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0, forward
-                )
-                v4 = self.knife_collide(b, g, s, m, pos, v3, trig)
+                v2 = collide(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0)
+                v3 = collide(v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0)
+                # knife: rigid motion from pose g to pose g + 1 over this substep
+                k0, k1 = self.knife[b, g], self.knife[b, g + 1]
+                c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
+                c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
+                rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
+                q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
+                moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
+                vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
+                sdf_k, n_local = self.knife_sdf(q)
+                n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
+                vk = self.lift(vk2)
+                v4 = collide(v3, self.lift(n2), self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
+                self.work[b, s] += m * (v4 - v3).dot(vk)  # impulse · knife velocity
                 v5 = ti.Vector(
                     [
                         ti.select(
@@ -463,39 +461,6 @@ def _make_class(ti: Any) -> type:
                 self.grid_v[f, J] = v5
             else:
                 self.grid_v[f, J] = ti.Vector.zero(self.real, self.dim)
-
-        @ti.func
-        def contact(self, v, normal, friction, v_collider, inside, forward: ti.template()):
-            if ti.static(forward):
-                return self.contact_inside(v, normal, friction, v_collider, inside)
-            else:
-                return collide(v, normal, friction, v_collider, inside)
-
-        @ti.func
-        def contact_inside(self, v, normal, friction, v_collider, inside):
-            """`collide`, its arithmetic only where it changes v (forward kernels only)."""
-            out = v
-            if inside:
-                out = collide(v, normal, friction, v_collider, True)
-            return out
-
-        @ti.func
-        def knife_collide(self, b, g, s, m, pos, v, trig):
-            """Contact with the knife in its rigid motion from pose g to pose g + 1 over this
-            substep; adds the work it does to the scene's `work`."""
-            dt = self.prm[P_DT]
-            k0, k1 = self.knife[b, g], self.knife[b, g + 1]
-            c0, s0, c1, s1 = trig[0], trig[1], trig[2], trig[3]
-            rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
-            q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
-            moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
-            vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
-            sdf_k, n_local = self.knife_sdf(q)
-            n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
-            vk = self.lift(vk2)
-            out = collide(v, self.lift(n2), self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
-            self.work[b, s] += m * (out - v).dot(vk)  # impulse · knife velocity
-            return out
 
         @ti.func
         def g2p_particle(self, f, p):
@@ -530,7 +495,7 @@ def _make_class(ti: Any) -> type:
                 self.p2g_particle(f, p, F_new, stress)
             ti.loop_config(serialize=self.serial)
             for J in ti.grouped(ti.ndrange(self.batch, *self.grid_shape)):
-                self.grid_node(f, g, s, J, self.knife_trig(J[0], g), False)
+                self.grid_node(f, g, s, J)
             ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.g2p_particle(f, p)
@@ -585,15 +550,9 @@ def _make_class(ti: Any) -> type:
                 ti.loop_config(serialize=self.serial)
             for b in range(self.batch):
                 if self.active[b]:
-                    trig = self.knife_trig(b, g)
                     for node in ti.grouped(ti.ndrange(*self.grid_shape)):
                         self.grid_node(
-                            f,
-                            g,
-                            s,
-                            ti.Vector([b] + [node[d] for d in ti.static(range(self.dim))]),
-                            trig,
-                            True,
+                            f, g, s, ti.Vector([b] + [node[d] for d in ti.static(range(self.dim))])
                         )
             if ti.static(top):
                 ti.loop_config(serialize=self.serial)
