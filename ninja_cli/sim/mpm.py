@@ -253,18 +253,19 @@ def _make_class(ti: Any) -> type:
             keeps its orientation and stays elastic needs only the left stretch √b = R·Fᵀ
             (b = F·Fᵀ), and then 2μ(F − R)Fᵀ = 2μ(b − √b). Cayley–Hamilton gives √b from the
             invariants i₁, i₂ of the singular values (their sum and pairwise products):
-            √b = ((i₁² − i₂)·b + i₁J·I − b²)/(i₁i₂ − J) (Hoger and Carlson). Most particles are plainly elastic: tr(b)/J^⅔ − 3
-            within `elastic_bound`, tested as tr(b)³ ≤ (3 + bound)³·J² (no root); there i₁, i₂
-            come from b's invariants by Newton's method (`stretch_invariants`); the rest take b's
-            eigenvalues (`sym_eigenvalues`) for the exact yield test, and the SVD if they
-            yield. Inverted particles take the SVD."""
+            √b = ((i₁² − i₂)·b + i₁J·I − b²)/(i₁i₂ − J) (Hoger and Carlson). Most particles
+            are plainly elastic: tr(b)/J^⅔ − 3 within `elastic_bound`, tested as
+            tr(b)³ ≤ (3 + bound)³·J² (no root); there i₁, i₂ come from b's invariants by
+            Newton's method (`stretch_invariants`); the rest take b's eigenvalues
+            (`sym_eigenvalues`) for the exact yield test, and the SVD if they yield. Inverted
+            particles take the SVD."""
             F_new, stress = F_tmp, ti.Matrix.zero(self.real, 3, 3)
             J = F_tmp.determinant()
             if J > 0.0:
                 b = F_tmp @ F_tmp.transpose()
                 big1 = b.trace()
                 if big1 * big1 * big1 <= self.prm[P_ELASTIC_3D] * J * J:
-                    i1, i2 = self.stretch_invariants(b, J)
+                    i1, i2 = self.stretch_invariants(b, big1, J)
                     stress = self.elastic_3d(b, J, i1, i2)
                 else:
                     s = ti.sqrt(ti.max(self.sym_eigenvalues(b), 0.0))
@@ -289,12 +290,11 @@ def _make_class(ti: Any) -> type:
             return 2.0 * self.prm[P_MU] * (b - root_b) + eye * self.prm[P_LAM] * J * (J - 1.0)
 
         @ti.func
-        def stretch_invariants(self, b, J):
+        def stretch_invariants(self, b, big1, J):
             """i₁ = Σσ and i₂ = Σσᵢσⱼ from b's invariants I₁ = Σσ², I₂ = Σσᵢ²σⱼ² and J = Πσ:
             i₁² − 2i₂ = I₁ and i₂² − 2J·i₁ = I₂, solved by Newton from (√(3I₁), I₁), the root
             for an isotropic stretch. `P_ELASTIC_3D` keeps the deviatoric strain small, so the
             start is within ~1e-3 of the root and each step squares the error."""
-            big1 = b.trace()
             big2 = 0.5 * (big1 * big1 - (b * b).sum())
             i1, i2 = ti.sqrt(3.0 * big1), big1
             for _ in ti.static(range(3 if ti.static(self.real == ti.f64) else 2)):
