@@ -77,7 +77,9 @@ def optimize(preset: Preset) -> OptimizePreset:
     from ninja_cli.trajopt import TrajOptConfig
 
     def grid(p: Preset) -> SimConfig:
-        return dataclasses.replace(simulator(p), max_actions=60)
+        # The tiny grid keeps the whole horizon's frames (~0.7 GB for a batch of 6) so the
+        # gradient recomputes nothing: 0.83 against 1.18 s an iteration (docs/benchmarks.md).
+        return dataclasses.replace(simulator(p), max_actions=60, chunk_actions=60 if p is Preset.tiny else 1)
 
     if preset is Preset.tiny:
         return OptimizePreset(TrajOptConfig(iters=3, warm_iters=5), grid(Preset.tiny), 4, None)

@@ -118,11 +118,20 @@ def task_mpm99(substeps: int = 400, arch: str = "cpu") -> dict[str, Any]:
 
 
 def task_gradient(
-    preset: str = "tiny", n_actions: int = 10, dim: int = 2, batch: int = 1, arch: str = "cpu"
+    preset: str = "tiny",
+    n_actions: int = 10,
+    dim: int = 2,
+    batch: int = 1,
+    arch: str = "cpu",
+    adjoint: str = "auto",
 ) -> dict[str, Any]:
     """Forward (no-grad, fused) vs the gradient pass (forward with checkpoints, then backward)."""
     cfg = dataclasses.replace(
-        presets.simulator(Preset(preset), dim), max_actions=max(n_actions, 2), batch=batch, arch=arch
+        presets.simulator(Preset(preset), dim),
+        max_actions=max(n_actions, 2),
+        batch=batch,
+        arch=arch,
+        adjoint=adjoint,
     )
     plain = CuttingSim(cfg)
     plain.load([None] * batch)

@@ -19,6 +19,7 @@ from ninja_cli.config import SceneConfig
 
 Precision = Literal["f32", "f64"]
 Arch = Literal["cpu", "cuda"]
+Adjoint = Literal["auto", "hand", "generated"]
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,9 @@ class SimConfig:
     batch: int = 1  # scenes per simulator (capacity)
     max_actions: int = 80  # horizon capacity
     chunk_actions: int = 1  # actions between gradient checkpoints
+    adjoint: Adjoint = (
+        "auto"  # gradients: hand-written (2D, `sim.adjoint`), Taichi's generated; auto: hand in 2D
+    )
     seed: int = 0
     material: MaterialConfig = field(default_factory=MaterialConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
@@ -103,6 +107,14 @@ class SimConfig:
             raise ValueError(f"stiffness_scale must be in (0, 1], got {self.stiffness_scale!r}")
         if self.batch < 1 or self.max_actions < 1 or self.chunk_actions < 1:
             raise ValueError("batch, max_actions and chunk_actions must be at least 1")
+        if self.adjoint not in ("auto", "hand", "generated"):
+            raise ValueError(f"adjoint must be auto, hand or generated, got {self.adjoint!r}")
+        if self.adjoint == "hand" and self.dim != 2:
+            raise ValueError("the hand-written adjoint is 2D only; use adjoint='generated' or 'auto' in 3D")
+
+    @property
+    def hand_adjoint(self) -> bool:
+        return self.adjoint == "hand" or (self.adjoint == "auto" and self.dim == 2)
 
     @property
     def effective_material(self) -> MaterialConfig:

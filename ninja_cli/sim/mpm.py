@@ -49,28 +49,24 @@ def elastic_bound(threshold: float, a: float = 0.3) -> float:
 
 
 def build(config: SimConfig, n_particles_capacity: int, requires_grad: bool) -> Any:
-    """Initialise Taichi for `config` and return an `Mpm` with fields allocated."""
+    """Initialise Taichi for `config` and return an `Mpm` with fields allocated; in 2D its
+    gradients come from the hand-written adjoint unless `config.adjoint` asks for Taichi's."""
+    from ninja_cli.sim import adjoint
+
     ti = runtime.ensure(config.arch, config.precision)
-    return _make_class(ti)(config, n_particles_capacity, requires_grad)
+    cls = _make_class(ti)
+    if config.hand_adjoint:
+        cls = adjoint.make_class(ti, cls)
+    return cls(config, n_particles_capacity, requires_grad)
 
 
 def _make_class(ti: Any) -> type:
     """Define the solver class against an initialised `ti` (Taichi must not load at import)."""
 
-    @ti.func
-    def collide(v, normal, friction, v_collider, inside):
-        """Coulomb contact against a rigid collider moving at v_collider; no-op outside it."""
-        rel = v - v_collider
-        vn = rel.dot(normal)
-        push = ti.min(vn, 0.0)  # only the approaching part is removed
-        rel_t = rel - vn * normal
-        t_norm = ti.sqrt(rel_t.dot(rel_t) + 1e-20)
-        keep = ti.max(0.0, 1.0 + friction * push / t_norm)
-        rel_new = rel_t * keep + (vn - push) * normal
-        return ti.select(inside, v_collider + rel_new, v)
-
     @ti.data_oriented
     class Mpm:
+        recompute_stores = True  # the backward reads the SVD a storing recompute keeps
+
         def __init__(self, config: SimConfig, n_cap: int, requires_grad: bool) -> None:
             dim, real = config.dim, ti.f64 if config.precision == "f64" else ti.f32
             self.config, self.dim, self.real = config, dim, real
@@ -95,11 +91,13 @@ def _make_class(ti: Any) -> type:
             self.C = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # APIC affine velocity
             self.F = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # deformation gradient
             self.scene_of = ti.field(ti.i32, n)  # which batch scene a particle belongs to
-            # per-substep intermediates
-            self.F_tmp = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # trial deformation
-            self.U = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)  # SVD of F_tmp
-            self.sig = ti.Vector.field(dim, real, (fr, n), needs_grad=g)
-            self.V = ti.Matrix.field(dim, dim, real, (fr, n), needs_grad=g)
+            # per-substep intermediates, for Taichi's adjoint only (one unused frame otherwise)
+            gi = g and self.recompute_stores
+            fi = fr if gi else 1
+            self.F_tmp = ti.Matrix.field(dim, dim, real, (fi, n), needs_grad=gi)  # trial deformation
+            self.U = ti.Matrix.field(dim, dim, real, (fi, n), needs_grad=gi)  # SVD of F_tmp
+            self.sig = ti.Vector.field(dim, real, (fi, n), needs_grad=gi)
+            self.V = ti.Matrix.field(dim, dim, real, (fi, n), needs_grad=gi)
             # grid, one per scene and frame
             gs = (fr, self.batch, *self.grid_shape)
             self.grid_mv = ti.Vector.field(dim, real, gs, needs_grad=g)  # momentum after P2G
@@ -362,6 +360,22 @@ def _make_class(ti: Any) -> type:
             m_all = ti.select(d4 > s0123, ti.Vector([0.0, 1.0]), m0123)
             return s_all, m_all
 
+        @ti.func
+        def knife_motion(self, b, g, pos):
+            """The blade over substep g of scene b, seen from grid node `pos`: the rigid motion
+            from pose g to pose g + 1 gives the node's position q in the blade's frame and the
+            blade's velocity vk2 there; also its signed distance and outward normal (world n2)."""
+            k0, k1 = self.knife[b, g], self.knife[b, g + 1]
+            c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
+            c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
+            rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
+            q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
+            moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
+            vk2 = (moved - ti.Vector([pos[0], pos[1]])) / self.prm[P_DT]
+            sdf_k, n_local = self.knife_sdf(q)
+            n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
+            return c0, s0, c1, s1, rel, q, vk2, sdf_k, n_local, n2
+
         # ---- kernels: one substep ----------------------------------------------------------
         # The backward pass: `substep_ad.grad`, then the hand-written `svd_grad`.
         @ti.kernel
@@ -420,47 +434,72 @@ def _make_class(ti: Any) -> type:
             adjoint is exact (machine-notes, trap 1)."""
             m = self.grid_m[f, J]
             if m > self.prm[P_MASS_EPS]:
-                dt = self.prm[P_DT]
-                b = J[0]
-                node = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
-                pos = self.lower + ti.cast(node, self.real) / self.inv_dx
-                gravity = ti.Vector.unit(self.dim, 1, self.real) * (self.prm[P_GRAVITY] * dt)
-                v0 = self.grid_mv[f, J] / m + gravity
+                b, node, pos = self.node_place(J)
+                v0 = self.grid_mv[f, J] / m + self.gravity_kick()
                 zero = ti.Vector.zero(self.real, self.dim)
-                up = ti.Vector.unit(self.dim, 1, self.real)
-                left = -ti.Vector.unit(self.dim, 0, self.real)
-                board_sdf = pos[1] - self.prm[P_BOARD_Y]
-                v1 = collide(v0, up, self.prm[P_FRICTION_BOARD], zero, board_sdf <= 0.0)
-                support_sdf = self.prm[P_SUPPORT_X] - pos[0]
-                v2 = collide(v1, left, self.prm[P_FRICTION_SUPPORT], zero, support_sdf <= 0.0)
-                v3 = collide(v2, self.core_normal[J], self.prm[P_FRICTION_CORE], zero, self.core_sdf[J] < 0.0)
-                # knife: rigid motion from pose g to pose g + 1 over this substep
-                k0, k1 = self.knife[b, g], self.knife[b, g + 1]
-                c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
-                c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
-                rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
-                q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
-                moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])
-                vk2 = (moved - ti.Vector([pos[0], pos[1]])) / dt
-                sdf_k, n_local = self.knife_sdf(q)
-                n2 = ti.Vector([c0 * n_local[0] - s0 * n_local[1], s0 * n_local[0] + c0 * n_local[1]])
+                n_b, f_b, in_b, n_s, f_s, in_s, n_c, f_c, in_c = self.static_colliders(J, pos)
+                v1 = self.collide(v0, n_b, f_b, zero, in_b)
+                v2 = self.collide(v1, n_s, f_s, zero, in_s)
+                v3 = self.collide(v2, n_c, f_c, zero, in_c)
+                _c0, _s0, _c1, _s1, _rel, _q, vk2, sdf_k, _nl, n2 = self.knife_motion(b, g, pos)
                 vk = self.lift(vk2)
-                v4 = collide(v3, self.lift(n2), self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
+                v4 = self.collide(v3, self.lift(n2), self.prm[P_FRICTION_KNIFE], vk, sdf_k < 0.0)
                 self.work[b, s] += m * (v4 - v3).dot(vk)  # impulse · knife velocity
                 v5 = ti.Vector(
-                    [
-                        ti.select(
-                            (node[d] < 2 and v4[d] < 0.0)
-                            or (node[d] > ti.static(self.grid_shape[d]) - 3 and v4[d] > 0.0),
-                            0.0,
-                            v4[d],
-                        )
-                        for d in ti.static(range(self.dim))
-                    ]
+                    [ti.select(self.wall_stops(node, v4, d), 0.0, v4[d]) for d in ti.static(range(self.dim))]
                 )
                 self.grid_v[f, J] = v5
             else:
                 self.grid_v[f, J] = ti.Vector.zero(self.real, self.dim)
+
+        @ti.func
+        def collide(self, v, normal, friction, v_collider, inside):
+            """Coulomb contact against a rigid collider moving at v_collider; no-op outside it."""
+            rel = v - v_collider
+            vn = rel.dot(normal)
+            push = ti.min(vn, 0.0)  # only the approaching part is removed
+            rel_t = rel - vn * normal
+            t_norm = ti.sqrt(rel_t.dot(rel_t) + 1e-20)
+            keep = ti.max(0.0, 1.0 + friction * push / t_norm)
+            rel_new = rel_t * keep + (vn - push) * normal
+            return ti.select(inside, v_collider + rel_new, v)
+
+        @ti.func
+        def node_place(self, J):
+            """Scene, grid index and position of node J = (scene, i, j[, k])."""
+            node = ti.Vector([J[d + 1] for d in ti.static(range(self.dim))])
+            return J[0], node, self.lower + ti.cast(node, self.real) / self.inv_dx
+
+        @ti.func
+        def gravity_kick(self):
+            return ti.Vector.unit(self.dim, 1, self.real) * (self.prm[P_GRAVITY] * self.prm[P_DT])
+
+        @ti.func
+        def static_colliders(self, J, pos):
+            """(normal, friction, inside) of the board, the support and the core at node J, in the
+            order the grid update applies them."""
+            up = ti.Vector.unit(self.dim, 1, self.real)
+            left = -ti.Vector.unit(self.dim, 0, self.real)
+            board_sdf = pos[1] - self.prm[P_BOARD_Y]
+            support_sdf = self.prm[P_SUPPORT_X] - pos[0]
+            return (
+                up,
+                self.prm[P_FRICTION_BOARD],
+                board_sdf <= 0.0,
+                left,
+                self.prm[P_FRICTION_SUPPORT],
+                support_sdf <= 0.0,
+                self.core_normal[J],
+                self.prm[P_FRICTION_CORE],
+                self.core_sdf[J] < 0.0,
+            )
+
+        @ti.func
+        def wall_stops(self, node, v, d: ti.template()):
+            """The grid's outer two layers stop motion outward along axis d."""
+            return (node[d] < 2 and v[d] < 0.0) or (
+                node[d] > ti.static(self.grid_shape[d]) - 3 and v[d] > 0.0
+            )
 
         @ti.func
         def g2p_particle(self, f, p):
@@ -649,10 +688,11 @@ def _make_class(ti: Any) -> type:
                 self.v.grad[f, p] = ti.Vector.zero(self.real, self.dim)
                 self.C.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
                 self.F.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-                self.F_tmp.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-                self.U.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-                self.sig.grad[f, p] = ti.Vector.zero(self.real, self.dim)
-                self.V.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                if ti.static(self.recompute_stores):
+                    self.F_tmp.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                    self.U.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                    self.sig.grad[f, p] = ti.Vector.zero(self.real, self.dim)
+                    self.V.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
             ti.loop_config(serialize=self.serial)
             for J in ti.grouped(ti.ndrange(frames, self.batch, *self.grid_shape)):
                 self.grid_mv.grad[J] = ti.Vector.zero(self.real, self.dim)
@@ -673,9 +713,11 @@ def _make_class(ti: Any) -> type:
             for j in range(count):
                 self.substep_fused((f + j) % self.frames, g + j, s, n, False)
 
-        def substep_grad(self, f: int, g: int, s: int, n: int) -> None:
-            """Back-propagate through substep f, whose forward values are stored in frame f."""
-            self.substep_ad.grad(f, g, s, n)
-            self.svd_grad(f, n)
+        def substeps_grad(self, f: int, g: int, s: int, count: int, n: int) -> None:
+            """Back-propagate through `count` substeps from frame f (global substep g, action s),
+            whose forward values a storing recompute kept: Taichi's adjoint, then `svd_grad`."""
+            for j in reversed(range(count)):
+                self.substep_ad.grad(f + j, g + j, s, n)
+                self.svd_grad(f + j, n)
 
     return Mpm

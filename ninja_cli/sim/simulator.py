@@ -315,7 +315,7 @@ class CuttingSim:
         for a0, a1 in chunks:  # forward: keep only the chunk boundaries
             checkpoints.append(state)
             self._write_frame0(state)
-            self._run_chunk(a0, a1, store=a1 == n_steps)  # the last chunk is not recomputed
+            self._run_chunk(a0, a1, store=a1 == n_steps and m.recompute_stores)  # not recomputed
             state = self._read_frame((a1 - a0) * n_sub)
         self._check_bounds(state[0])
         energy = m.work.to_numpy()[: self.n_scenes, :n_steps].copy()
@@ -327,15 +327,14 @@ class CuttingSim:
         for (a0, a1), start in zip(reversed(chunks), reversed(checkpoints), strict=True):
             if carry is not None:  # the last chunk's frames are still there from the forward pass
                 self._write_frame0(start)
-                self._run_chunk(a0, a1, store=True)  # recompute, keeping every intermediate
+                self._run_chunk(a0, a1, store=m.recompute_stores)  # recompute its frames
             m.clear_grads((a1 - a0) * n_sub + 1, self.n)
             m.work.grad.from_numpy(work_grad.astype(real))
             last = (a1 - a0) * n_sub
             if carry is not None:
                 m.write_state(last, self.n, *carry, grad=True)
             for s in reversed(range(a0, a1)):
-                for j in reversed(range(n_sub)):
-                    m.substep_grad((s - a0) * n_sub + j, s * n_sub + j, s, self.n)
+                m.substeps_grad((s - a0) * n_sub, s * n_sub, s, n_sub, self.n)
             carry = self._read_frame(0, grad=True)
         grad = m.knife.grad.to_numpy()[: self.n_scenes, : sub.shape[1]].astype(np.float64)
         self.last_timing = {"forward_s": t1 - t0, "backward_s": time.perf_counter() - t1}
