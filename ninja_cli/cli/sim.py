@@ -204,6 +204,14 @@ def bench(
     table.add_row("2D f32 particle-updates/s, mpm99", f"{t['mpm99']['particle_updates_per_s']:.3g}", "")
     table.add_row("ratio ours / mpm99", f"{t['ratio_vs_mpm99']:.2f}", "≥ 0.7")
     table.add_row("backward / forward (per step)", f"{results['backward_over_forward']:.2f}", "≤ 3")
+    tg = results["teacher_gradient"]
+    table.add_row(
+        "teacher: backward / forward, whole horizon",
+        f"{tg['hand_whole_horizon']['backward_over_forward']:.2f}",
+        "≤ 2",
+    )
+    table.add_row("teacher: gradient iteration per demo", f"{tg['iteration_per_demo_s']:.3f} s", "≤ 0.2 s")
+    table.add_row("teacher: hand / Taichi's adjoint, time", f"{tg['hand_over_generated_time']:.2f}", "")
     table.add_row(
         "batch 8 / batch 1 time per step", f"{results['batch']['batch8_over_batch1_time']:.2f}", "≤ 3"
     )

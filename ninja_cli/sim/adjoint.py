@@ -61,6 +61,10 @@ def make_class(ti: Any, base: type) -> type:
     class HandAdjointMpm(base):
         recompute_stores = False
 
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self.knife_trig = ti.Vector.field(4, self.real, self.batch)  # this substep's, per scene
+
         @ti.func
         def weight_grad(self, fx, gw):
             """d/dfx of the quadratic B-spline weights, given gw[k, d] = dL/dw[k][d]."""
@@ -77,7 +81,7 @@ def make_class(ti: Any, base: type) -> type:
             gx_new = self.x.grad[nf, p]
             g_v = self.v.grad[nf, p] + self.prm[P_DT] * gx_new
             g_C = 4.0 * self.inv_dx * self.C.grad[nf, p]
-            g_fx = ti.Vector.zero(self.real, self.dim)
+            v_new = ti.Vector.zero(self.real, self.dim)  # Σ wt·gv, through which g_C reaches fx
             gw = ti.Matrix.zero(self.real, 3, self.dim)
             for offset in ti.static(ti.grouped(ti.ndrange(3, 3))):
                 dpos = ti.cast(offset, self.real) - fx
@@ -87,16 +91,18 @@ def make_class(ti: Any, base: type) -> type:
                 g_node = g_v + g_C @ dpos
                 self.grid_v.grad[f, b, base + offset] += wt * g_node
                 g_wt = gv.dot(g_node)
-                g_fx -= wt * (g_C.transpose() @ gv)
+                v_new += wt * gv
                 for d in ti.static(range(2)):
                     gw[offset[d], d] += g_wt * partial[d]
-            self.x.grad[f, p] += gx_new + (g_fx + self.weight_grad(fx, gw)) * self.inv_dx
+            self.x.grad[f, p] = gx_new + (self.weight_grad(fx, gw) - g_C.transpose() @ v_new) * self.inv_dx
 
         @ti.func
         def grid_adjoint(self, f, g, s, J):
             """Replays `Mpm.grid_node` on node J and back-propagates its velocity's and the
             knife work's gradients to the node's momentum and mass and the two knife poses."""
             m = self.grid_m[f, J]
+            g5 = self.grid_v.grad[f, J]
+            self.grid_v.grad[f, J] = ti.Vector.zero(self.real, 2)  # zero again for the next pass
             if m > self.prm[P_MASS_EPS]:
                 b, node, pos = self.node_place(J)
                 v0 = self.grid_mv[f, J] / m + self.gravity_kick()
@@ -105,10 +111,12 @@ def make_class(ti: Any, base: type) -> type:
                 v1 = self.collide(v0, n_b, f_b, zero, in_b)
                 v2 = self.collide(v1, n_s, f_s, zero, in_s)
                 v3 = self.collide(v2, n_c, f_c, zero, in_c)
-                c0, s0, c1, s1, rel, q, vk, sdf_k, n_local, n2 = self.knife_motion(b, g, pos)
+                k0, k1 = self.knife[b, g], self.knife[b, g + 1]
+                c0, s0, c1, s1, rel, q, vk, sdf_k, n_local, n2 = self.knife_motion_at(
+                    k0, k1, self.knife_trig[b], pos
+                )
                 fk, in_k = self.prm[P_FRICTION_KNIFE], sdf_k < 0.0
                 v4 = self.collide(v3, n2, fk, vk, in_k)
-                g5 = self.grid_v.grad[f, J]
                 g4 = ti.Vector(
                     [ti.select(self.wall_stops(node, v4, d), 0.0, g5[d]) for d in ti.static(range(2))]
                 )
@@ -142,30 +150,20 @@ def make_class(ti: Any, base: type) -> type:
                 self.grid_m.grad[f, J] = 0.0
 
         @ti.func
-        def material_adjoint(self, F, g_new, g_stress):
-            """dL/dF_tmp given dL/dF_new and dL/dstress, for `Mpm.material`'s 2D update. With
-            F = Σσᵢuᵢvᵢᵀ (σᵢ ≥ 0) the stress's rotation UVᵀ and the other factor U·diag(1, −1)·Vᵀ
-            are R(θ) and Q(φ) if det F > 0, else Q(φ) and R(θ) (Taichi's SVD of an inverted F
-            keeps σ positive, so UVᵀ is a reflection); σ₁,₂ = (r₁ + r₂)/2, |r₁ − r₂|/2."""
+        def material_replay(self, F):
+            """`Mpm.material`'s 2D update of the trial F (to rounding), keeping what its adjoint
+            needs. With F = Σσᵢuᵢvᵢᵀ (σᵢ ≥ 0) the stress's rotation UVᵀ and the other factor
+            U·diag(1, −1)·Vᵀ are R(θ) and Q(φ) if det F > 0, else Q(φ) and R(θ) (Taichi's SVD of an
+            inverted F keeps σ positive, so UVᵀ is a reflection); σ₁,₂ = (r₁ + r₂)/2, |r₁ − r₂|/2."""
             a, b, c, d = F[0, 0], F[0, 1], F[1, 0], F[1, 1]
             r1 = ti.max(ti.sqrt((a + d) ** 2 + (c - b) ** 2), 1e-12)
             r2 = ti.max(ti.sqrt((a - d) ** 2 + (b + c) ** 2), 1e-12)
             R = ti.Matrix([[a + d, b - c], [c - b, a + d]]) / r1
             Q = ti.Matrix([[a - d, b + c], [b + c, d - a]]) / r2
-            dR = ti.Matrix([[-R[1, 0], -R[0, 0]], [R[0, 0], -R[1, 0]]])  # dR/dθ
-            dQ = ti.Matrix([[-Q[0, 1], Q[0, 0]], [Q[0, 0], Q[0, 1]]])  # dQ/dφ
-            upright = a * d - b * c > 0.0
-            polar, other = R, Q
-            if not upright:
-                polar, other = Q, R
-            sign2 = ti.select(upright, 1.0, -1.0)  # dσ₂ = sign2·(dr₁ − dr₂)/2
-            s1_raw, s2_raw = 0.5 * (r1 + r2), 0.5 * sign2 * (r1 - r2)
-            s1, s2 = ti.max(s1_raw, 0.05), ti.max(s2_raw, 0.05)
-            plastic = s1 > self.prm[P_YIELD_RATIO] * s2
-            mu = self.prm[P_MU]
-            k_yield = self.prm[P_YIELD] / (2.0 * mu)
+            _upright, polar, other, s1, s2, _s1_raw, _s2_raw, plastic = self.singular_split(F, r1, r2, R, Q)
+            k_yield = self.prm[P_YIELD] / (2.0 * self.prm[P_MU])
             F_new = F
-            e1, e2, half, norm, shrink, p1, p2 = 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0
+            half, norm, shrink, p1, p2 = 0.0, 1.0, 0.0, 0.0, 0.0
             if plastic:
                 e1, e2 = ti.log(s1), ti.log(s2)
                 half = 0.5 * (e1 - e2)
@@ -173,6 +171,29 @@ def make_class(ti: Any, base: type) -> type:
                 shrink = ti.max(norm - k_yield, 0.0) / norm
                 p1, p2 = ti.exp(e1 - shrink * half), ti.exp(e2 + shrink * half)
                 F_new = 0.5 * (p1 + p2) * polar + 0.5 * (p1 - p2) * other
+            return r1, r2, R, Q, half, norm, shrink, p1, p2, F_new, self.kirchhoff(F_new, polar)
+
+        @ti.func
+        def singular_split(self, F, r1, r2, R, Q):
+            """UVᵀ, U·diag(1, −1)·Vᵀ, the clamped and raw singular values, and the yield test."""
+            upright = F.determinant() > 0.0
+            polar, other = R, Q
+            if not upright:
+                polar, other = Q, R
+            s1_raw = 0.5 * (r1 + r2)
+            s2_raw = 0.5 * ti.select(upright, r1 - r2, r2 - r1)
+            s1, s2 = ti.max(s1_raw, 0.05), ti.max(s2_raw, 0.05)
+            return upright, polar, other, s1, s2, s1_raw, s2_raw, s1 > self.prm[P_YIELD_RATIO] * s2
+
+        @ti.func
+        def material_adjoint(self, F, replay, g_new, g_stress):
+            """dL/dF_tmp given dL/dF_new and dL/dstress, from `material_replay(F)`."""
+            r1, r2, R, Q, half, norm, shrink, p1, p2, F_new, _ = replay
+            upright, polar, other, s1, s2, s1_raw, s2_raw, plastic = self.singular_split(F, r1, r2, R, Q)
+            sign2 = ti.select(upright, 1.0, -1.0)  # dσ₂ = sign2·(dr₁ − dr₂)/2
+            dR = ti.Matrix([[-R[1, 0], -R[0, 0]], [R[0, 0], -R[1, 0]]])  # dR/dθ
+            dQ = ti.Matrix([[-Q[0, 1], Q[0, 0]], [Q[0, 0], Q[0, 1]]])  # dQ/dφ
+            mu = self.prm[P_MU]
             # Kirchhoff stress 2μ(F_new − UVᵀ)F_newᵀ + λJ(J − 1)I
             J = F_new.determinant()
             cof = ti.Matrix([[F_new[1, 1], -F_new[1, 0]], [-F_new[0, 1], F_new[0, 0]]])
@@ -185,6 +206,7 @@ def make_class(ti: Any, base: type) -> type:
             g_other = ti.Matrix.zero(self.real, 2, 2)
             g_tmp = g_F
             if plastic:  # F_new = P·UVᵀ + M·U·diag(1, −1)·Vᵀ with P, M = (p₁ ± p₂)/2
+                k_yield = self.prm[P_YIELD] / (2.0 * mu)
                 g_polar += 0.5 * (p1 + p2) * g_F
                 g_other = 0.5 * (p1 - p2) * g_F
                 g_P, g_M = (g_F * polar).sum(), (g_F * other).sum()
@@ -208,14 +230,13 @@ def make_class(ti: Any, base: type) -> type:
             C, F0 = self.C[f, p], self.F[f, p]
             trial = ti.Matrix.identity(self.real, 2) + dt * C
             F_tmp = trial @ F0
-            _, stress = self.material(F_tmp)
+            replay = self.material_replay(F_tmp)
             k_stress = -dt * self.prm[P_VOL] * 4.0 * self.inv_dx**2
-            affine = k_stress * stress + mass * C
+            affine = k_stress * replay[10] + mass * C
             momentum = mass * self.v[f, p]
             base, fx, w = self.stencil(self.x[f, p])
             g_mom = ti.Vector.zero(self.real, 2)
             g_aff = ti.Matrix.zero(self.real, 2, 2)
-            g_fx = ti.Vector.zero(self.real, 2)
             gw = ti.Matrix.zero(self.real, 3, 2)
             for offset in ti.static(ti.grouped(ti.ndrange(3, 3))):
                 dpos = (ti.cast(offset, self.real) - fx) / self.inv_dx
@@ -224,18 +245,23 @@ def make_class(ti: Any, base: type) -> type:
                 g_mv = self.grid_mv.grad[f, b, base + offset]
                 g_mom += wt * g_mv
                 g_aff += wt * g_mv.outer_product(dpos)
-                g_fx -= wt * (affine.transpose() @ g_mv) / self.inv_dx
                 g_wt = g_mv.dot(momentum + affine @ dpos) + self.grid_m.grad[f, b, base + offset] * mass
                 for d in ti.static(range(2)):
                     gw[offset[d], d] += g_wt * partial[d]
-            self.x.grad[f, p] += (g_fx + self.weight_grad(fx, gw)) * self.inv_dx
-            self.v.grad[f, p] += mass * g_mom
-            g_tmp = self.material_adjoint(F_tmp, self.F.grad[nf, p], k_stress * g_aff)
-            self.F.grad[f, p] += trial.transpose() @ g_tmp
-            self.C.grad[f, p] += mass * g_aff + dt * g_tmp @ F0.transpose()
+            # dpos = (offset − fx)·dx, so Σ wt·affineᵀ·g_mv (= affineᵀ·g_mom) flows to fx with −dx
+            self.x.grad[f, p] += self.weight_grad(fx, gw) * self.inv_dx - affine.transpose() @ g_mom
+            self.v.grad[f, p] = mass * g_mom
+            g_tmp = self.material_adjoint(F_tmp, replay, self.F.grad[nf, p], k_stress * g_aff)
+            self.F.grad[f, p] = trial.transpose() @ g_tmp
+            self.C.grad[f, p] = mass * g_aff + dt * g_tmp @ F0.transpose()
 
         @ti.func
         def adjoint_body(self, f, g, s, n, top: ti.template()):
+            if ti.static(top):
+                ti.loop_config(serialize=self.serial)
+            for b in range(self.batch):  # the blade's trig once a scene, not once a node
+                t0, t1 = self.knife[b, g][2], self.knife[b, g + 1][2]
+                self.knife_trig[b] = ti.Vector([ti.cos(t0), ti.sin(t0), ti.cos(t1), ti.sin(t1)])
             if ti.static(top):
                 ti.loop_config(serialize=self.serial)
             for p in range(n):
@@ -248,6 +274,18 @@ def make_class(ti: Any, base: type) -> type:
                 ti.loop_config(serialize=self.serial)
             for p in range(n):
                 self.p2g_adjoint(f, p)
+
+        @ti.kernel
+        def clear_grads(self, frames: ti.i32, n: ti.i32):
+            """Zero the particles' gradients in the chunk's last frame, before its carry (if any)
+            is written: the adjoint assigns every other frame's at their first write, and zeroes
+            `grid_v.grad`, the one gradient it accumulates, as it reads it."""
+            ti.loop_config(serialize=self.serial)
+            for p in range(n):
+                self.x.grad[frames - 1, p] = ti.Vector.zero(self.real, 2)
+                self.v.grad[frames - 1, p] = ti.Vector.zero(self.real, 2)
+                self.C.grad[frames - 1, p] = ti.Matrix.zero(self.real, 2, 2)
+                self.F.grad[frames - 1, p] = ti.Matrix.zero(self.real, 2, 2)
 
         @ti.kernel
         def substep_adjoint(self, f: ti.i32, g: ti.i32, s: ti.i32, n: ti.i32):

@@ -124,14 +124,17 @@ def task_gradient(
     batch: int = 1,
     arch: str = "cpu",
     adjoint: str = "auto",
+    chunk_actions: int = 1,
 ) -> dict[str, Any]:
-    """Forward (no-grad, fused) vs the gradient pass (forward with checkpoints, then backward)."""
+    """Forward (no-grad, fused) vs the gradient pass (forward with checkpoints, then backward);
+    `chunk_actions` ≥ `n_actions` keeps the whole horizon (no recompute), as the teacher does."""
     cfg = dataclasses.replace(
         presets.simulator(Preset(preset), dim),
         max_actions=max(n_actions, 2),
         batch=batch,
         arch=arch,
         adjoint=adjoint,
+        chunk_actions=min(chunk_actions, max(n_actions, 2)),
     )
     plain = CuttingSim(cfg)
     plain.load([None] * batch)
@@ -221,6 +224,16 @@ def run_all(
     grad10 = run_task("gradient", arch=arch, preset="quick", n_actions=10)
     results["backward_over_forward"] = grad10["backward_over_forward"]
     results["gradient_quick_10"] = grad10
+    say("the teacher's gradient: hand-written adjoint vs Taichi's")
+    teacher = {"preset": "tiny", "n_actions": 40, "batch": 6}
+    hand = run_task("gradient", arch=arch, **teacher, chunk_actions=40)
+    generated = run_task("gradient", arch=arch, **teacher, adjoint="generated")
+    results["teacher_gradient"] = {
+        "hand_whole_horizon": hand,
+        "generated_chunked": generated,
+        "iteration_per_demo_s": (hand["grad_forward_pass_s"] + hand["backward_s"]) / teacher["batch"],
+        "hand_over_generated_time": hand["gradient_step_s"] / generated["gradient_step_s"],
+    }
     say("batched scenes")
     one = run_task("ours_forward", arch=arch, preset="quick", n_actions=6, batch=1)
     eight = run_task("ours_forward", arch=arch, preset="quick", n_actions=6, batch=8)

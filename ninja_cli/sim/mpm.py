@@ -6,11 +6,12 @@ One substep reads top to bottom as the physics does (Hu et al. 2018, MLS-MPM):
 The forward kernels need no SVD but for inverted particles, and in 3D yielding ones
 (`material`).
 Everything has a frame axis over one checkpoint chunk (`x[f, p]`, `grid_m[f, b, i, j]`;
-kernels read frame f and write f + 1, never in place) so Taichi autodiff stays legal and the
-backward pass, after recomputing the chunk from its checkpoint, runs per substep one
+kernels read frame f and write f + 1, never in place), so the backward pass reads every
+substep's state and grids from the frames. In 2D it is the hand-written adjoint
+(`sim.adjoint`). In 3D, after a recompute that also stores the SVD, it runs per substep one
 Taichi-generated adjoint (`substep_ad.grad`: G2P, grid, P2G in reverse) and the hand-written
-SVD backward (`svd_grad`: differentiating Taichi's iterative SVD is not reliable), without
-recomputing grids a second time. Without gradients there are two frames, used alternately.
+SVD backward (`svd_grad`: differentiating Taichi's iterative SVD is not reliable); the 2D
+tests take it as their reference. Without gradients there are two frames, used alternately.
 On a CPU every loop is serial (see `Mpm.__init__`).
 
 Differentiated kernels are branch-free single assignment (`ti.select`, fresh names): a local
@@ -366,8 +367,14 @@ def _make_class(ti: Any) -> type:
             from pose g to pose g + 1 gives the node's position q in the blade's frame and the
             blade's velocity vk2 there; also its signed distance and outward normal (world n2)."""
             k0, k1 = self.knife[b, g], self.knife[b, g + 1]
-            c0, s0 = ti.cos(k0[2]), ti.sin(k0[2])
-            c1, s1 = ti.cos(k1[2]), ti.sin(k1[2])
+            return self.knife_motion_at(
+                k0, k1, ti.Vector([ti.cos(k0[2]), ti.sin(k0[2]), ti.cos(k1[2]), ti.sin(k1[2])]), pos
+            )
+
+        @ti.func
+        def knife_motion_at(self, k0, k1, trig, pos):
+            """`knife_motion` from the two poses and their (cos θ0, sin θ0, cos θ1, sin θ1)."""
+            c0, s0, c1, s1 = trig[0], trig[1], trig[2], trig[3]
             rel = ti.Vector([pos[0] - k0[0], pos[1] - k0[1]])
             q = ti.Vector([c0 * rel[0] + s0 * rel[1], -s0 * rel[0] + c0 * rel[1]])  # R(−θ0)·rel
             moved = ti.Vector([k1[0] + c1 * q[0] - s1 * q[1], k1[1] + s1 * q[0] + c1 * q[1]])

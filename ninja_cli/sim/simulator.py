@@ -4,8 +4,10 @@ A `CuttingSim` holds a batch of independent scenes advanced by the same kernel l
 GPU a small scene alone leaves the device idle; on a CPU, whose loops run serially, a batch
 costs about the sum of its scenes and saves only the launches.
 Gradients use checkpoint/recompute: the state at each chunk boundary is kept on the host,
-and a chunk is re-simulated (with every intermediate stored) just before it is
-back-propagated, so memory is bounded by one chunk whatever the horizon.
+and a chunk is re-simulated just before it is back-propagated, so memory is bounded by one
+chunk whatever the horizon; a chunk as long as the horizon recomputes nothing. In 2D the
+backward is the hand-written adjoint (`sim.adjoint`), which needs only the frames a plain
+forward leaves; Taichi's generated one (3D) needs a recompute that also stores the SVD.
 A closed loop drives the same kernels one action at a time (`reset_state`, `step`): no
 horizon limit, and to the bit the energies and particles a `rollout` of those poses gives.
 """
