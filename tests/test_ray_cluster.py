@@ -102,9 +102,24 @@ def _alive(cluster: LoopbackCluster) -> set[str]:
     return {n["node_id"] for n in cluster.nodes() if n["alive"]}
 
 
+def _cache_a_stale_token(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make Ray hold another cluster's token, as a process that met one first does (Ray 2.61
+    loads the token once a process; another test file on this worker may have)."""
+    from ray._raylet import AuthenticationTokenLoader
+
+    stale = tmp_path / "stale_token"
+    stale.write_text("0" * 64)
+    with monkeypatch.context() as mp:
+        mp.setenv("RAY_AUTH_TOKEN_PATH", str(stale))
+        AuthenticationTokenLoader.instance().reset_cache()
+        assert AuthenticationTokenLoader.instance().get_raw_token() == "0" * 64
+
+
 def test_optimize_demos_runs_on_both_nodes_bit_for_bit(
     two_nodes: LoopbackCluster, base: Store, local_demos: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """Also when the process holds a stale token from an earlier Ray session."""
+    _cache_a_stale_token(tmp_path, monkeypatch)
     store = _copy(base, tmp_path)
     log = tmp_path / "nodes.txt"
     monkeypatch.setattr(optimize_demos, "run_job", _on_node(trajopt.run_job, log))

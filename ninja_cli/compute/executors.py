@@ -90,6 +90,18 @@ def _use_token_auth_if_available() -> None:
         os.environ["RAY_AUTH_MODE"] = "token"
 
 
+def _reload_auth_token() -> None:
+    """Ray 2.61 loads its auth token once a process and keeps it, so a process that already
+    ran a Ray session (a local instance, another cluster) would send that session's token
+    and be refused ("InvalidAuthToken"). Dropping the cache makes this session read the
+    token the environment names now. Releases without the cache have nothing to drop."""
+    try:
+        from ray._raylet import AuthenticationTokenLoader
+    except ImportError:
+        return
+    AuthenticationTokenLoader.instance().reset_cache()
+
+
 def _check_reachable(address: str) -> None:
     """Fail in seconds, not after Ray's minutes of reconnecting, when nothing listens there."""
     if address == "auto":
@@ -143,6 +155,7 @@ def _ray_session(
         raise NinjaError("--executor ray needs Ray: pip install 'roboninja[ray]'") from e
     started_here = not ray.is_initialized()
     if started_here:
+        _reload_auth_token()
         try:
             if address:
                 _check_reachable(address)
