@@ -78,7 +78,7 @@ def optimize(preset: Preset) -> OptimizePreset:
 
     def grid(p: Preset) -> SimConfig:
         # The tiny grid keeps the whole horizon's frames (~0.7 GB for a batch of 6) so the
-        # gradient recomputes nothing: 0.83 against 1.18 s an iteration (docs/benchmarks.md).
+        # gradient recomputes nothing: 0.76–0.78 against 1.17 s an iteration (docs/benchmarks.md).
         return dataclasses.replace(simulator(p), max_actions=60, chunk_actions=60 if p is Preset.tiny else 1)
 
     if preset is Preset.tiny:

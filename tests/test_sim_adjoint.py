@@ -29,7 +29,10 @@ def _random_substep(sim: CuttingSim, rng: np.random.Generator) -> dict[str, np.n
     flesh moving and turning, and random gradients arriving at the substep's end."""
     n = sim.n
     x = sim._initial_state[0]
-    rot = lambda a: np.stack([np.cos(a), -np.sin(a), np.sin(a), np.cos(a)], -1).reshape(-1, 2, 2)  # noqa: E731
+
+    def rot(a: np.ndarray) -> np.ndarray:
+        return np.stack([np.cos(a), -np.sin(a), np.sin(a), np.cos(a)], -1).reshape(-1, 2, 2)
+
     sig = np.exp(rng.normal(0.0, 0.15, (n, 2)))
     sig[rng.random(n) < 0.1, 1] *= -1.0  # inverted
     F = rot(rng.uniform(-np.pi, np.pi, n)) @ (sig[:, :, None] * rot(rng.uniform(-np.pi, np.pi, n)))

@@ -5,8 +5,9 @@ a recompute that launches once a substep, and then two more launches a substep b
 (`svd_grad`). This one reads only what a plain forward leaves in the chunk's frames (x, v, C, F
 and the grids), rebuilds the rest per particle (the 2D polar factor and singular values in
 closed form, as `Mpm.material` does), and runs all substeps of an action in one launch on the
-CPU. Same derivative as the generated one, to rounding (tests/test_sim_adjoint.py); the
-generated one stays for 3D and as that test's reference.
+CPU. The same derivative as the generated one, to rounding, and closer to finite differences
+where Taichi's SVD-based replay is off (tests/test_sim_adjoint.py); the generated one stays
+for 3D and as that test's reference.
 
 Notation in the 2D material adjoint, F = [[a, b], [c, d]]: r₁ = √((a + d)² + (c − b)²),
 r₂ = √((a − d)² + (b + c)²), R = rot(θ) with θ = atan2(c − b, a + d) (the polar factor when

@@ -81,9 +81,8 @@ class SimConfig:
     batch: int = 1  # scenes per simulator (capacity)
     max_actions: int = 80  # horizon capacity
     chunk_actions: int = 1  # actions between gradient checkpoints
-    adjoint: Adjoint = (
-        "auto"  # gradients: hand-written (2D, `sim.adjoint`), Taichi's generated; auto: hand in 2D
-    )
+    # gradients: hand-written (2D only, `sim.adjoint`) or Taichi's generated; auto: hand in 2D
+    adjoint: Adjoint = "auto"
     seed: int = 0
     material: MaterialConfig = field(default_factory=MaterialConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)

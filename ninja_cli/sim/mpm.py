@@ -384,7 +384,8 @@ def _make_class(ti: Any) -> type:
             return c0, s0, c1, s1, rel, q, vk2, sdf_k, n_local, n2
 
         # ---- kernels: one substep ----------------------------------------------------------
-        # The backward pass: `substep_ad.grad`, then the hand-written `svd_grad`.
+        # Taichi's backward pass (3D, and the 2D tests' reference): `substep_ad.grad`, then the
+        # hand-written `svd_grad`.
         @ti.kernel
         def svd_grad(self, f: ti.i32, n: ti.i32):
             """dL/dF_tmp from dL/dU, dL/dσ, dL/dV (Townsend's formula, split for stability),
@@ -695,11 +696,10 @@ def _make_class(ti: Any) -> type:
                 self.v.grad[f, p] = ti.Vector.zero(self.real, self.dim)
                 self.C.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
                 self.F.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-                if ti.static(self.recompute_stores):
-                    self.F_tmp.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-                    self.U.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-                    self.sig.grad[f, p] = ti.Vector.zero(self.real, self.dim)
-                    self.V.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                self.F_tmp.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                self.U.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                self.sig.grad[f, p] = ti.Vector.zero(self.real, self.dim)
+                self.V.grad[f, p] = ti.Matrix.zero(self.real, self.dim, self.dim)
             ti.loop_config(serialize=self.serial)
             for J in ti.grouped(ti.ndrange(frames, self.batch, *self.grid_shape)):
                 self.grid_mv.grad[J] = ti.Vector.zero(self.real, self.dim)
